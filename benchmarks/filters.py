@@ -224,12 +224,111 @@ def numpy_pf_run(m: dict, y: np.ndarray, u: np.ndarray, n: int, n_particles: int
     return out
 
 
+
+# ---------------------------------------------------------------------------------------------
+# Floors: what XLA on this CPU costs for the irreducible parts of each figure
+# ---------------------------------------------------------------------------------------------
+
+
+def scan_us_per_step(body: Callable, carry0: object, n: int, repeats: int) -> float:
+    """Microseconds per iteration of ``lax.scan(body)`` over ``n`` steps (compiled, best of)."""
+    run = jax.jit(lambda c: jax.lax.scan(body, c, None, length=n))
+    jax.block_until_ready(run(carry0))
+    tb, _ = best_time(lambda: jax.block_until_ready(run(carry0)), repeats)
+    return 1e6 * tb / n
+
+
+def floors(m: dict, f: Callable, y: np.ndarray, u: np.ndarray, repeats: int,
+           filterpy_rates: dict, numpy_pf_rates: dict) -> list[tuple[str, str, str]]:
+    """Lower bounds on the time of each figure, measured on the parts nothing can remove.
+
+    * EKF whole record: one scan step of only the time update every EKF must do, the model,
+      its Jacobian and ``P ← F P Fᵀ + Q`` (stored).
+    * Online: the two compiled step functions (predict, correct) called back to back with
+      device-resident arguments, i.e. the object API minus its Python wrapper, and an empty
+      compiled call with the same arguments.
+    * Particle filter: one scan step of only the batched user model, the process-noise draws
+      with their transform by ``L_Q`` and the weighted-mean estimate (no likelihood, resampling
+      or covariance).
+    """
+    from nlid._filters._common import mm
+    from nlid._filters._particle import gaussian_noise
+
+    out = []
+    Q = jnp.asarray(m["Q"])
+    u0 = jnp.asarray(u[0])
+
+    def ekf_predict_only(c, _):
+        # The least an EKF time update can do: f, its Jacobian (forward mode) and F P Fᵀ + Q,
+        # stored, as nlid writes it; no correction, no predicted output, no status checks.
+        x, P = c
+        F = jax.jacfwd(lambda z: f(z, u0))(x)
+        Pn = mm(mm(F, P), F.T) + Q
+        return (f(x, u0), Pn), Pn
+
+    t_cov = scan_us_per_step(ekf_predict_only, (jnp.asarray(m["x0"]), jnp.asarray(m["P0"])),
+                             N_SAMPLES, repeats)
+    fp_us = 1e6 / filterpy_rates["ekf"]
+    out.append(("EKF: scan step of x <- f(x), F = df/dx, P <- F P F' + Q only",
+                f"{t_cov:.2f} us/step",
+                f"caps the EKF at {1e6 / t_cov:,.0f} steps/s = {fp_us / t_cov:.1f}x filterpy "
+                f"(30x needs {fp_us / 30:.2f} us/step)"))
+
+    nl = 2000
+    for kind in ("ekf", "ukf"):
+        cls = nlid.ExtendedKalmanFilter if kind == "ekf" else nlid.UnscentedKalmanFilter
+        filt = cls(f, jax_functions(m)[1], m["x0"], m["P0"], m["Q"], m["R"], nu=NU)
+        filt.predict(u[0])
+        filt.correct(y[0], u[0])
+        fp_, fc_ = filt._fn("predict"), filt._fn("correct")
+        p, mf, v = filt._pflat, filt._measurement_flat(None)[1], filt._v
+        ud, yud = jnp.asarray(u[0]), jnp.asarray(np.concatenate((y[0], u[0])))
+        empty = jax.jit(lambda p, v, u, args: v)
+        jax.block_until_ready(empty(p, v, ud, ()))
+
+        def raw(fp_=fp_, fc_=fc_, p=p, mf=mf, v=v, ud=ud, yud=yud):
+            for _ in range(nl):
+                fp_(p, v, ud, ()).block_until_ready()
+                fc_(p, mf, v, yud, ()).block_until_ready()
+
+        def empty_calls(p=p, v=v, ud=ud, empty=empty):
+            for _ in range(nl):
+                empty(p, v, ud, ()).block_until_ready()
+
+        tr, _ = best_time(raw, repeats)
+        te, _ = best_time(empty_calls, repeats)
+        out.append((f"{kind.upper()}: compiled predict + correct, no Python wrapper",
+                    f"{1e6 * tr / nl:.1f} us",
+                    f"(an empty compiled call: {1e6 * te / nl:.1f} us)"))
+
+    Lq = jnp.asarray(np.linalg.cholesky(m["Q"]))
+    for n_p in (1000, 10_000):
+        w = jnp.full(n_p, 1.0 / n_p)
+
+        def pf_step(c, _, n_p=n_p, w=w):
+            X, key = c
+            key, sub = jax.random.split(key)
+            Xn = jax.vmap(lambda x: f(x, u0))(X) + gaussian_noise(sub, (n_p, NX)) @ Lq.T
+            return (Xn, key), w @ Xn  # the weighted-mean estimate the NumPy filter reports too
+
+        n_steps = 200
+        t_pf = scan_us_per_step(pf_step, (jnp.zeros((n_p, NX)), jax.random.PRNGKey(0)),
+                                n_steps, repeats)
+        rate = n_p / t_pf
+        out.append((f"PF {n_p:,}: scan step of model + noise + mean estimate only",
+                    f"{rate:.2f} M/s",
+                    f"= {rate * 1e6 / numpy_pf_rates[n_p]:.1f}x the NumPy filter (target 2x, "
+                    "50 M/s)"))
+    return out
+
 # ---------------------------------------------------------------------------------------------
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="timing repeats; the best is reported (the machine's noise is one-sided)")
+    ap.add_argument("--no-floors", action="store_true", help="skip the table of measured floors")
     ap.add_argument("--filterpy-samples", type=int, default=4000,
                     help="samples of the record timed for filterpy (its rate is per step)")
     ap.add_argument("--pf-samples", type=int, default=500)
@@ -256,6 +355,8 @@ def main() -> None:
     # --- whole-record throughput --------------------------------------------------------------
     nf = opts.filterpy_samples
     results = {}
+    fp_rates: dict[str, float] = {}
+    np_pf_rates: dict[int, float] = {}
     for kind in ("ekf", "ukf"):
         cls = nlid.ExtendedKalmanFilter if kind == "ekf" else nlid.UnscentedKalmanFilter
         filt = cls(f, h, m["x0"], m["P0"], m["Q"], m["R"], nu=NU)
@@ -279,6 +380,7 @@ def main() -> None:
                               max(1, opts.repeats - 1))
             ref = filterpy_ukf_run(m, y, u, 200, 1e-3)
             diff = np.max(np.abs(ref - res.states[:200]))
+        fp_rates[kind] = nf / tf
         add(f"{kind.upper()} run_filter, 20k samples, M=10", ours, nf / tf, "steps/s",
             f"  (range {N_SAMPLES / max(ts):,.0f}-{ours:,.0f}; without storing the covariances "
             f"{N_SAMPLES / tnc:,.0f} = {nf / tf and (N_SAMPLES / tnc) / (nf / tf):.1f}x; first "
@@ -326,6 +428,7 @@ def main() -> None:
                                                             store_covariances=False),
                            opts.repeats)
         tn, _ = best_time(lambda n_p=n_p: numpy_pf_run(m, y, u, npf, n_p), opts.repeats)
+        np_pf_rates[n_p] = n_p * npf / tn
         ours, theirs = n_p * npf / tb, n_p * npf / tn
         rows.append((f"PF {n_p:,} particles, particle-steps/s", f"{ours / 1e6:.2f} M",
                      f"{theirs / 1e6:.2f} M", f"{ours / theirs:.1f}x"
@@ -360,6 +463,12 @@ def main() -> None:
         print(f"{r[0]:{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]}")
     print("baselines: filterpy EKF/UKF (alpha=1e-3) timed on the first "
           f"{nf:,} samples; NumPy bootstrap PF on the first {npf:,}.")
+    if not opts.no_floors:
+        fl = floors(m, f, y, u, opts.repeats, fp_rates, np_pf_rates)
+        w = [max(len(r[i]) for r in fl) for i in range(2)]
+        print("\nmeasured floors (the parts of each figure that no filter code can remove):")
+        for r in fl:
+            print(f"{r[0]:{w[0]}}  {r[1]:>{w[1]}}  {r[2]}")
 
 
 if __name__ == "__main__":

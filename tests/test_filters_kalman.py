@@ -407,3 +407,53 @@ def test_estimator_from_state_space_and_model():
         nlid.estimator(ss, "kalman")
     with pytest.raises(TypeError, match="state_space"):
         nlid.estimator(object(), "ekf")
+
+
+def _textbook_ut_update(h, x, P, R, alpha, beta, kappa):
+    """Independent reference: MATLAB's sigma points and weights, the textbook sums."""
+    n = x.shape[0]
+    c = alpha**2 * (n + kappa)
+    L = np.linalg.cholesky(P)
+    X = np.vstack([x, x + np.sqrt(c) * L.T, x - np.sqrt(c) * L.T])
+    wm = np.full(2 * n + 1, 1.0 / (2 * c))
+    wm[0] = 1.0 - n / c
+    wc = wm.copy()
+    wc[0] += 1.0 - alpha**2 + beta
+    Z = np.array([h(xi) for xi in X])
+    zhat = wm @ Z
+    dZ, dX = Z - zhat, X - x
+    Pyy = (wc[:, None] * dZ).T @ dZ + R
+    Pxy = (wc[:, None] * dX).T @ dZ
+    K = Pxy @ np.linalg.inv(Pyy)
+    return K, P - K @ Pyy @ K.T
+
+
+@pytest.mark.parametrize("alpha", [1.0, 1e-3])
+def test_ukf_scalar_update_square_root(alpha):
+    # The scalar-measurement factor update (Potter's form, no QR) against the textbook
+    # covariance update, for a nonlinear h whose second differences matter.
+    from nlid._filters._spec import MeasSpec, make_meas_noise
+    from nlid._filters._ukf import ukf_correct
+
+    rng = np.random.default_rng(11)
+    n = 5
+    G = rng.normal(size=(n, n))
+    P = 0.2 * (G @ G.T + 0.5 * np.eye(n))
+    x = rng.normal(size=n)
+    R = np.array([[0.03]])
+    a = rng.normal(size=n)
+
+    def h(xx):
+        return jnp.atleast_1d(jnp.sin(a @ xx) + 0.3 * (xx[0] * xx[1]))
+
+    meas = MeasSpec(h=lambda xx, u: h(xx), ny=1, nv=1)
+    xn, Ln, info = ukf_correct(meas, make_meas_noise(R), jnp.asarray(x),
+                               jnp.asarray(np.linalg.cholesky(P)), jnp.array([0.4]),
+                               jnp.zeros(0), (), (alpha, 2.0, 0.0))
+    assert int(info.status) == 0
+    K, P_ref = _textbook_ut_update(lambda xx: np.asarray(h(jnp.asarray(xx))), x, P, R,
+                                   alpha, 2.0, 0.0)
+    Ln = np.asarray(Ln)
+    scale = np.max(np.abs(P))
+    np.testing.assert_allclose(Ln @ Ln.T, P_ref, rtol=0, atol=1e-9 * scale)
+    assert np.all(np.linalg.eigvalsh(P_ref) > 0)

@@ -15,6 +15,7 @@ number of calls.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -179,13 +180,18 @@ def _predict_flat(core: Any, dims: _Dims, lay: _Layout, pflat: jax.Array, *rest:
 
 
 def _correct_flat(core: Any, dims: _Dims, meas: MeasSpec | None, own: bool, lay: _Layout,
-                  mlay: _Layout, pflat: jax.Array, mflat: jax.Array, *rest: Any) -> Any:
-    return _correct_impl(core, dims, meas, own, lay.unflatten(pflat), mlay.unflatten(mflat),
-                         *rest)
+                  mlay: _Layout, pflat: jax.Array, mflat: jax.Array, v: jax.Array,
+                  yu: jax.Array, args: tuple) -> Any:
+    # y and u arrive as one vector [y, u]: one host-to-device transfer instead of two.
+    ny = (core.meas if meas is None else meas).ny
+    return _correct_impl(core, dims, meas, own, lay.unflatten(pflat), mlay.unflatten(mflat), v,
+                         yu[:ny], yu[ny:], args)
 
 
-def _step_flat(core: Any, dims: _Dims, lay: _Layout, pflat: jax.Array, *rest: Any) -> Any:
-    return _step_impl(core, dims, lay.unflatten(pflat), *rest)
+def _step_flat(core: Any, dims: _Dims, lay: _Layout, pflat: jax.Array, v: jax.Array,
+               yu: jax.Array, args: tuple) -> Any:
+    ny = core.meas.ny  # y and u arrive as one vector [y, u] (see _correct_flat)
+    return _step_impl(core, dims, lay.unflatten(pflat), v, yu[:ny], yu[ny:], args)
 
 
 class _Unpacked(NamedTuple):
@@ -472,9 +478,11 @@ class _KalmanFilter:
         """
         meas, mnoise = self._measurement_flat(measurement)
         y = as_output(y, meas.ny)
-        if not np.all(np.isfinite(y)):
+        # math.isfinite on the few entries of y is ~10x cheaper than np.isfinite on the hot path.
+        if not all(map(math.isfinite, y.tolist())):
             return self.state, self.covariance
-        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v, y, self._u(u), args)
+        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v,
+                                           np.concatenate((y, self._u(u))), args)
         out = _unpack(packed, self._dims)
         self._accept(packed, out, " in correct")
         self.last_log_likelihood = float(out.rest[-1])
@@ -490,7 +498,7 @@ class _KalmanFilter:
             :attr:`covariance` hold the prediction for the next sample.
         """
         y = as_output(y, self.ny)
-        packed = self._fn("step")(self._pflat, self._v, y, self._u(u), args)
+        packed = self._fn("step")(self._pflat, self._v, np.concatenate((y, self._u(u))), args)
         out = _unpack(packed, self._dims)
         self._accept(packed, out, " in step")
         return out.rest.copy()
@@ -503,7 +511,8 @@ class _KalmanFilter:
         """
         meas, mnoise = self._measurement_flat(measurement)
         y = as_output(y, meas.ny)
-        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v, y, self._u(u), args)
+        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v,
+                                           np.concatenate((y, self._u(u))), args)
         rest = _unpack(packed, self._dims).rest
         ny = meas.ny
         return rest[:ny].copy(), rest[ny:ny + ny * ny].reshape(ny, ny).copy()

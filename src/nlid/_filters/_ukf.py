@@ -14,10 +14,14 @@ moments are
 a sum of positive semi-definite terms (for β ≥ α²) with no large weights. The filter propagates
 a square-root factor ``L`` of ``P``: the predicted factor is the triangular factor of
 ``[√W d, √(β−α²) m, L_Q]`` (by QR, so rank deficiency is fine), and the corrected factor is that
-of the Joseph-form terms ``[L − K Gᵀ, K·[√(2W) r, √(β−α²) m_z, L_R]]`` where ``Pxy = L G`` and
-``r`` are the symmetric second differences of the measurement sigma points (the part of ``h``
-the statistical linearisation ``H̃ = Pxyᵀ P⁻¹`` does not explain). No downdates, no inverses of
-``P``; the result is positive semi-definite by construction and exact for linear models.
+of the Joseph-form terms ``[L − K Gᵀ, K·Reff]``, ``Reff = [√(2W) r, √(β−α²) m_z, L_R]``, where
+``Pxy = L G`` and ``r`` are the symmetric second differences of the measurement sigma points
+(the part of ``h`` the statistical linearisation ``H̃ = Pxyᵀ P⁻¹`` does not explain). Since
+``Pyy = Gᵀ G + Reff Reffᵀ`` exactly, for a scalar measurement the same product is reached
+without a QR by Potter's update ``L − K gᵀ/(1 + s)``, ``s = ‖Reff‖/√Pyy`` (a square root of
+``P(k|k)`` that is not triangular; the next sigma points only need some square root). No
+downdates, no inverses of ``P``; the result is positive semi-definite by construction and exact
+for linear models.
 
 Non-additive noise uses the augmented state ``[x; w]`` (predict) or ``[x; v]`` (correct).
 Correlated noise ``S`` is handled by decorrelation as in the EKF (see ``_ekf``).
@@ -186,7 +190,15 @@ def ukf_correct(
         cols += [np.sqrt(W) * dp[n:].T, np.sqrt(W) * dm[n:].T]
     cols.append(jnp.sqrt(jitter) * jnp.eye(ny))
     Reff = jnp.concatenate(cols, axis=1)
-    Ln = tria(jnp.concatenate([L - K @ G.T, K @ Reff], axis=1))
+    if ny == 1:
+        # Potter's scalar square-root update: with Pyy = gᵀg + ‖Reff‖² (exact, see above) the
+        # factor L − K gᵀ/(1 + s), s = ‖Reff‖/√Pyy, satisfies Ln Lnᵀ = L Lᵀ − K Pyy Kᵀ without
+        # a QR factorisation. Ln is a square root of P(k|k) (not triangular), which is all the
+        # sigma points need; s is formed from Reff directly, so nothing cancels as R → 0.
+        s = jnp.sqrt(jnp.sum(Reff * Reff)) / Ly[0, 0]
+        Ln = L - (K / (1.0 + s)) @ G.T
+    else:
+        Ln = tria(jnp.concatenate([L - K @ G.T, K @ Reff], axis=1))
     ll = gauss_loglik(e, Ly)
     status = jnp.where(ok, _finite_status(xn, Ln), STATUS_INNOVATION).astype(jnp.int32)
     return xn, Ln, GaussInfo(e, Pyy, ll, status)
