@@ -253,6 +253,7 @@ def floors(m: dict, f: Callable, y: np.ndarray, u: np.ndarray, repeats: int,
     """
     from nlid._filters._common import mm
     from nlid._filters._particle import gaussian_noise
+    from nlid._filters._spec import value_and_jacobian
 
     out = []
     Q = jnp.asarray(m["Q"])
@@ -262,9 +263,9 @@ def floors(m: dict, f: Callable, y: np.ndarray, u: np.ndarray, repeats: int,
         # The least an EKF time update can do: f, its Jacobian (forward mode) and F P Fᵀ + Q,
         # stored, as nlid writes it; no correction, no predicted output, no status checks.
         x, P = c
-        F = jax.jacfwd(lambda z: f(z, u0))(x)
+        xn, F = value_and_jacobian(lambda z: f(z, u0), x, "autodiff")
         Pn = mm(mm(F, P), F.T) + Q
-        return (f(x, u0), Pn), Pn
+        return (xn, Pn), Pn
 
     t_cov = scan_us_per_step(ekf_predict_only, (jnp.asarray(m["x0"]), jnp.asarray(m["P0"])),
                              N_SAMPLES, repeats)
