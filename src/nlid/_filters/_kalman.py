@@ -403,6 +403,10 @@ class _KalmanFilter:
     def _u(self, u: Any) -> np.ndarray:
         return as_input(u, self.nu)
 
+    def _yu(self, y: np.ndarray, u: Any) -> np.ndarray:
+        # The compiled correct/step take [y, u] as one vector (one host-to-device transfer).
+        return np.concatenate((y, self._u(u)))
+
     def _fn(self, name: str, meas: MeasSpec | None = None) -> Callable[..., Any]:
         """The compiled step function ``name`` (looked up once per object and measurement)."""
         if meas is None or meas is self._meas_spec:
@@ -481,8 +485,7 @@ class _KalmanFilter:
         # math.isfinite on the few entries of y is ~10x cheaper than np.isfinite on the hot path.
         if not all(map(math.isfinite, y.tolist())):
             return self.state, self.covariance
-        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v,
-                                           np.concatenate((y, self._u(u))), args)
+        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v, self._yu(y, u), args)
         out = _unpack(packed, self._dims)
         self._accept(packed, out, " in correct")
         self.last_log_likelihood = float(out.rest[-1])
@@ -498,7 +501,7 @@ class _KalmanFilter:
             :attr:`covariance` hold the prediction for the next sample.
         """
         y = as_output(y, self.ny)
-        packed = self._fn("step")(self._pflat, self._v, np.concatenate((y, self._u(u))), args)
+        packed = self._fn("step")(self._pflat, self._v, self._yu(y, u), args)
         out = _unpack(packed, self._dims)
         self._accept(packed, out, " in step")
         return out.rest.copy()
@@ -511,8 +514,7 @@ class _KalmanFilter:
         """
         meas, mnoise = self._measurement_flat(measurement)
         y = as_output(y, meas.ny)
-        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v,
-                                           np.concatenate((y, self._u(u))), args)
+        packed = self._fn("correct", meas)(self._pflat, mnoise, self._v, self._yu(y, u), args)
         rest = _unpack(packed, self._dims).rest
         ny = meas.ny
         return rest[:ny].copy(), rest[ny:ny + ny * ny].reshape(ny, ny).copy()
