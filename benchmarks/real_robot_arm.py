@@ -22,9 +22,17 @@ scores it on the second half, simulated from the estimated state at the start of
 record's two halves mirror each other, +20 and −20 rad/s; its last third alone is one plateau
 that no training part covers).
 
+``--filters`` adds the example's filter set-up for every family: each model's
+``state_space()`` (the grey box: its predictor form, Euler steps of Ts/100), EKF, UKF and a
+1,000-particle filter, predicting every sample and correcting every 10th. Each is run with the
+form's own noise and with the noise that ``nlid.tune_noise`` learns on the training part (the
+10-step prediction error, ``correct_every=10``; the particle filter takes the UKF's), and its
+10-step fit is printed beside the model's free-run simulation fit on the same part.
+
 Usage::
 
     python benchmarks/real_robot_arm.py [--families narx,hw,nss,greybox] [--no-split]
+    python benchmarks/real_robot_arm.py --filters [--families ...]
 
 The data are read from ``../shared/data/robot_arm_mathworks/`` (relative to the repository) or the
 folder ``$NLID_SHARED_DATA`` points at; the script says so and stops when they are absent.
@@ -168,6 +176,77 @@ def run(families: list[str], split: bool) -> list[dict[str, Any]]:
     return table
 
 
+def filter_forms(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, Any]:
+    """A family's model fitted on ``est`` and its filter forms for ``est`` and ``val``."""
+    if family in ("narx", "hw"):
+        m = fit_narx(est) if family == "narx" else fit_hw(est)
+        ss = m.state_space()
+        return {"train": (ss, est), "test": (ss, val), "out": 0,
+                "sim": float(nlid.compare(val, m).fits[m.name][0, 0])}
+    if family == "nss":
+        m, norm = fit_nss(est)
+        xy, xyv = nss_data(est, norm)[1], nss_data(val, norm)[1]
+        ss = m.state_space(data=xy)
+        out = xy.ny - 1  # the measured speed, the 15th output
+        return {"train": (ss, xy), "test": (ss, xyv), "out": out,
+                "sim": float(nlid.compare(xyv, m).fits["nss"][0, out])}
+    nlgr, pm = fit_greybox(est)
+
+    def form(d: nlid.IOData) -> Any:
+        # The example's filter transition (Euler steps of Ts/100; the gain held over a sample),
+        # started at rest at the record's first speed; P0 is the model's state prior.
+        y0 = float(d.y[0, 0])
+        return pm.state_space(method="euler", substeps=100, gain_sampling="euler",
+                              x0=[0.0, 0.0, y0, y0, y0])
+
+    return {"train": (form(est), est), "test": (form(val), val), "out": 0,
+            "sim": float(nlid.compare(val, nlgr).fits[nlgr.name or "model1"][0, 0])}
+
+
+def filter_scores(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, Any]:
+    """10-step fits on ``val`` of the EKF / UKF / PF, the form's noise and the tuned noise."""
+    import dataclasses
+
+    import jax
+
+    fm = filter_forms(family, est, val)
+    (ss_tr, d_tr), (ss_te, d_te), out = fm["train"], fm["test"], fm["out"]
+    row: dict[str, Any] = {"key": family, "sim": fm["sim"]}
+
+    def fit(ss: Any, kind: str) -> float | str:
+        opts = ({"n_particles": 1000, "key": jax.random.PRNGKey(0)} if kind == "pf" else {})
+        try:
+            res = nlid.run_filter(nlid.estimator(ss, kind, **opts), d_te, correct_every=10)
+        except nlid.FilterDivergedError as exc:
+            return f"diverged ({exc})"[:60]
+        return float(res.fit_percent[out])
+
+    t0 = time.perf_counter()
+    tuned = {}
+    for kind in ("ekf", "ukf"):
+        t = nlid.tune_noise(ss_tr, d_tr, kind, "scalar", objective="prediction",
+                            correct_every=10)
+        tuned[kind] = dataclasses.replace(ss_te, Q=t.Q, R=t.R, S=t.S)
+    tuned["pf"] = tuned["ukf"]
+    row["tune_time"] = time.perf_counter() - t0
+    for kind in ("ekf", "ukf", "pf"):
+        row[kind] = (fit(ss_te, kind), fit(tuned[kind], kind))
+    return row
+
+
+def print_filter_table(rows: list[dict[str, Any]], where: str) -> None:
+    def num(v: Any) -> str:
+        return f"{v:.2f} %" if isinstance(v, float) else str(v)
+
+    print(f"\n10-step fits on {where} (predict every sample, correct every 10th): "
+          "the form's noise -> tuned noise")
+    print("| model | simulation | EKF | UKF | PF | tuning time |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        cells = " | ".join(f"{num(r[k][0])} -> {num(r[k][1])}" for k in ("ekf", "ukf", "pf"))
+        print(f"| {LABEL[r['key']]} | {num(r['sim'])} | {cells} | {r['tune_time']:.0f} s |")
+
+
 def print_table(table: list[dict[str, Any]]) -> None:
     def num(v: float | None) -> str:
         return "" if v is None else f"{v:.2f} %"
@@ -186,8 +265,23 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default="narx,hw,nss,greybox")
     ap.add_argument("--no-split", action="store_true", help="skip the half-split figures")
+    ap.add_argument("--filters", action="store_true",
+                    help="the filters' 10-step fits instead of the models' fits")
     args = ap.parse_args(argv)
     fams: list[str] = [f.strip() for f in args.families.split(",") if f.strip()]
+    if args.filters:
+        folder = shared_data()
+        if folder is None:
+            raise SystemExit("the shared benchmark data (../shared/data) are absent; set "
+                             "NLID_SHARED_DATA to the folder that holds robot_arm_mathworks/")
+        est = load_record(folder)
+        half = est.N // 2
+        print_filter_table([filter_scores(f, est[:half], est[half:]) for f in fams],
+                           "the second half (models and noise fitted on the first)")
+        if not args.no_split:
+            print_filter_table([filter_scores(f, est[half:], est[:half]) for f in fams],
+                               "the first half (models and noise fitted on the second)")
+        return
     print_table(run(fams, not args.no_split))
 
 

@@ -124,3 +124,41 @@ def test_positive_definite_by_construction():
             assert lam[0] >= -1e-9 * max(1.0, lam[-1])
             assert np.linalg.eigvalsh(np.asarray(mn.R))[0] > 0
             assert np.linalg.eigvalsh(np.asarray(sn.Qt))[0] >= -1e-9 * max(1.0, lam[-1])
+
+
+def _two_state_form(Q):
+    """A 2-state linear system whose process noise enters one state only (rank-1 Q)."""
+    def f(x, u):
+        return jnp.array([0.6 * x[0] + 0.2 * x[1] + u[0], x[0]])
+
+    def h(x, u):
+        return x[:1]
+
+    return nlid.StateSpaceForm(f=f, h=h, nx=2, Q=Q, R=np.eye(1) * 0.5, nu=1, P0=np.eye(2))
+
+
+def _two_state_data(n, seed):
+    rng = np.random.default_rng(seed)
+    u = rng.standard_normal((n, 1))
+    x, y = np.zeros(2), np.empty((n, 1))
+    for k in range(n):
+        y[k, 0] = x[0] + np.sqrt(0.1) * rng.standard_normal()
+        x = np.array([0.6 * x[0] + 0.2 * x[1] + u[k, 0] + np.sqrt(0.3) * rng.standard_normal(),
+                      x[0]])
+    return y, u
+
+
+def test_singular_recipe_tuned_by_differences_for_the_ukf():
+    """A rank-1 recipe Q (as K Λ Kᵀ): the square-root UKF's JAX derivative is not finite there,
+    so the tuner differentiates numerically and still reaches the EKF's optimum."""
+    y, u = _two_state_data(3000, 5)
+    form = _two_state_form(np.diag([1.0, 0.0]))
+    ekf, ie = nlid.tune_noise(form, (y, u), "ekf", "scalar", return_info=True)
+    ukf, iu = nlid.tune_noise(form, (y, u), "ukf", "scalar", return_info=True)
+    assert iu.iterations > 0 and iu.final_value < iu.initial_value
+    # a linear model: the EKF and the UKF are the same filter, so are their optima
+    np.testing.assert_allclose(ukf.Q[0, 0], ekf.Q[0, 0], rtol=0.02)
+    np.testing.assert_allclose(ukf.R[0, 0], ekf.R[0, 0], rtol=0.02)
+    # and both near the truth (Q = 0.3, R = 0.1) at N = 3000
+    assert abs(ekf.Q[0, 0] / 0.3 - 1) < 0.25 and abs(ekf.R[0, 0] / 0.1 - 1) < 0.25
+    assert not ie.finite_differences

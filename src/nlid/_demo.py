@@ -92,7 +92,10 @@ class _ModelRun:
     est_time: float
     filter_data: Any
     ss: Any
+    # (form, data) the noise covariances are tuned on: the estimation data
+    tune_on: tuple[Any, Any] | None = None
     filter_fits: dict[str, float] = field(default_factory=dict)
+    recipe_fits: dict[str, float] = field(default_factory=dict)
     filter_rates: dict[str, float] = field(default_factory=dict)
     filter_results: dict[str, Any] = field(default_factory=dict)
     output: int = 0  # which output channel the scopes show
@@ -119,7 +122,8 @@ def _narx(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
                "validation data (compare(vData, nlarx1, 10))")
     return _ModelRun("narx", "Nonlinear ARX (wavelet network)", m, repr(m),
                      float(m.report.fit_percent[0]), float(cmp_sim.fits["nlarx1"][0, 0]),
-                     float(cmp10.fits["nlarx1"][0, 0]), dt, val, m.state_space())
+                     float(cmp10.fits["nlarx1"][0, 0]), dt, val, m.state_space(),
+                     tune_on=(m.state_space(), est))
 
 
 def _hw(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
@@ -149,7 +153,8 @@ def _hw(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
                "(zero initial conditions)")
     fit_sim = float(cmp_sim.fits["nlhw1"][0, 0])
     return _ModelRun("hw", "Hammerstein-Wiener [7 7 1]", m, repr(m),
-                     float(m.report.fit_percent[0]), fit_sim, fit_sim, dt, val, m.state_space())
+                     float(m.report.fit_percent[0]), fit_sim, fit_sim, dt, val, m.state_space(),
+                     tune_on=(m.state_space(), est))
 
 
 def _nss(est: Any, val: Any, quick: bool, rep: _Report, key: int) -> _ModelRun:
@@ -202,7 +207,8 @@ def _nss(est: Any, val: Any, quick: bool, rep: _Report, key: int) -> _ModelRun:
     ss = m.state_space(data=XY)
     run = _ModelRun("nss", "Neural state space (14 lagged states)", m, repr(m),
                     float(fits_e[out]), float(cmp_v.fits["nss"][0, out]),
-                    float(cmp_v.fits["nss"][0, out]), dt, XYv, ss, output=out)
+                    float(cmp_v.fits["nss"][0, out]), dt, XYv, ss, output=out,
+                    tune_on=(ss, XY))
     run.summary += "\nFits of the 14 states on the estimation data: " + ", ".join(
         f"{f:.1f}" for f in fits_e[:nx]) + " %"
     return run
@@ -230,18 +236,44 @@ def _greybox(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
     # The MathWorks example's filter transition: Euler steps of Ts/100. The predictor form's
     # continuous-time noise K e becomes Ts² K Λ Kᵀ over one sample when e is held
     # (gain_sampling="euler"); the continuous-time K Λ Kᵀ taken as a per-sample covariance
-    # overstates it by 1/Ts². The validation run starts at rest: deflections zero, the three speeds
-    # at the first measured speed (the model's own initial-state rule), with an initial uncertainty
-    # of the order of the measurement noise rather than MATLAB's unit default, which is far wider
-    # than the motion of this arm and makes the α = 1e-3 UKF's local sigma points misleading.
-    y0 = float(val.y[0, 0])
-    r = float(np.asarray(pm.noise_variance)[0, 0])
-    ss = pm.state_space(method="euler", substeps=100, gain_sampling="euler",
-                        x0=np.array([0.0, 0.0, y0, y0, y0]), P0=r * np.eye(5))
+    # overstates it by 1/Ts². A run starts at rest: deflections zero, the three speeds at the
+    # record's first measured speed (the model's own initial-state rule); P0 is the model's state
+    # prior (the spread of its states on the estimation data).
+    def form(d: Any) -> Any:
+        y0 = float(d.y[0, 0])
+        return pm.state_space(method="euler", substeps=100, gain_sampling="euler",
+                              x0=np.array([0.0, 0.0, y0, y0, y0]))
+
     run = _ModelRun("greybox", "Grey box, predictor form", pm, repr(nlgr) + "\n\n" + repr(pm),
                     float(pm.report.fit_percent[0]), float(sim_v.fits[nlgr.name][0, 0]),
-                    float(cmp_v.fits[pm.name][0, 0]), dt, val, ss)
+                    float(cmp_v.fits[pm.name][0, 0]), dt, val, form(val),
+                    tune_on=(form(est), est))
     return run
+
+
+def _tuned_forms(run: _ModelRun, quick: bool) -> dict[str, Any]:
+    """Per filter kind, the validation form with noise learned on the estimation data.
+
+    ``nlid.tune_noise`` minimises the 10-step prediction error of the filter that corrects every
+    10th sample (the use below) over one factor on the form's ``Q`` and one on its ``R``. The
+    particle filter takes the UKF's noise; the quick run tunes the EKF only and gives its noise
+    to all three.
+    """
+    import dataclasses
+
+    import nlid
+
+    if run.tune_on is None:
+        return {k: run.ss for k in FILTER_KINDS}
+    ss_est, d_est = run.tune_on
+    out: dict[str, Any] = {}
+    for kind in ("ekf",) if quick else ("ekf", "ukf"):
+        t = nlid.tune_noise(ss_est, d_est, kind, "scalar", objective="prediction",
+                            correct_every=10, max_iter=15 if quick else 30)
+        out[kind] = dataclasses.replace(run.ss, Q=t.Q, R=t.R, S=t.S)
+    out.setdefault("ukf", out["ekf"])
+    out["pf"] = out["ukf"]
+    return out
 
 
 def _filters(run: _ModelRun, quick: bool, rep: _Report, key: int) -> None:
@@ -250,12 +282,18 @@ def _filters(run: _ModelRun, quick: bool, rep: _Report, key: int) -> None:
     import nlid
 
     d = run.filter_data
+    tuned = _tuned_forms(run, quick)
     fig, axes = plt.subplots(len(FILTER_KINDS), 1, figsize=(9, 7), sharex=True)
     for ax, kind in zip(axes, FILTER_KINDS, strict=True):
         opts: dict[str, Any] = {}
         if kind == "pf":
             opts = {"n_particles": 200 if quick else 1000, "key": key}
-        filt = nlid.estimator(run.ss, kind, **opts)
+        try:
+            recipe = nlid.run_filter(nlid.estimator(run.ss, kind, **opts), d, correct_every=10)
+            run.recipe_fits[kind] = float(recipe.fit_percent[run.output])
+        except nlid.FilterDivergedError:
+            run.recipe_fits[kind] = float("nan")
+        filt = nlid.estimator(tuned[kind], kind, **opts)
         res = nlid.run_filter(filt, d, correct_every=10)
         # Throughput of the compiled filter: time a second, identical run.
         t0 = time.perf_counter()
@@ -271,7 +309,8 @@ def _filters(run: _ModelRun, quick: bool, rep: _Report, key: int) -> None:
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("Time (seconds)")
-    axes[0].set_title(f"{run.label}: 10-step-ahead estimation (correct every 10th sample)")
+    axes[0].set_title(f"{run.label}: 10-step-ahead estimation (correct every 10th sample, "
+                      "noise learned from the estimation data)")
     fig.tight_layout()
     rep.figure(fig, f"{run.key}_scopes", f"{run.label}: measured output and the 10-step-ahead "
                "predictions of the EKF, UKF and particle filter")
@@ -370,20 +409,28 @@ def run_demo(
         log(f"=== {k}: EKF, UKF and particle filter, 10 steps ahead ===")
         _filters(run, quick, rep, key)
         for kind in FILTER_KINDS:
-            log(f"  {kind.upper()}: 10-step fit {run.filter_fits[kind]:.2f} %, "
+            log(f"  {kind.upper()}: 10-step fit {run.filter_fits[kind]:.2f} % with learned "
+                f"noise ({run.recipe_fits[kind]:.2f} % with the form's own), "
                 f"{run.filter_rates[kind]:.0f} samples/s")
         runs.append(run)
 
     header = (["model", "fit to estimation data %", "validation fit (simulation) %",
                "validation fit (10-step) %"]
-              + [f"{k.upper()} 10-step fit %" for k in FILTER_KINDS] + ["estimation time s"]
+              + [f"{k.upper()} 10-step fit % (form's own noise)" for k in FILTER_KINDS]
+              + ["estimation time s"]
               + [f"{k.upper()} samples/s" for k in FILTER_KINDS])
     rows = [[r.label, _pct(r.fit_est), _pct(r.fit_val), _pct(r.fit_val_10)]
-            + [_pct(r.filter_fits[k]) for k in FILTER_KINDS] + [f"{r.est_time:.1f}"]
+            + [f"{_pct(r.filter_fits[k])} ({_pct(r.recipe_fits[k])})" for k in FILTER_KINDS]
+            + [f"{r.est_time:.1f}"]
             + [f"{r.filter_rates[k]:.0f}" for k in FILTER_KINDS] for r in runs]
     elapsed = time.perf_counter() - t_all
     # The summary goes right after the data section, above the per-model details.
+    noise_note = ("<p>The filters' noise covariances Q and R are learned from the estimation "
+                  "data by <code>nlid.tune_noise</code> (the 10-step prediction error of the "
+                  "filter that corrects every 10th sample); the fits with each form's own "
+                  "noise (its <code>state_space()</code> recipe) are in brackets.</p>")
     rep.sections[summary_at:summary_at] = ["<h2>Summary</h2>", _table_html(header, rows),
+                                           noise_note,
                                            f"<pre>Total time: {elapsed:.1f} s</pre>"]
     log("\nSummary")
     for r in rows:

@@ -103,6 +103,9 @@ class IdentifiedModel(abc.ABC):
     # True when simulate() accepts x0="estimate" (every nlid family); compare() then starts
     # simulations from estimated initial states. A subclass without it keeps its own start.
     estimates_initial_state: bool = False
+    # (mean (nx,), covariance (nx, nx)) of the states along the estimation data, set by the
+    # estimators; the default x0 / P0 of state_space() (see record_state_prior).
+    state_prior: tuple[np.ndarray, np.ndarray] | None = None
 
     def _init_metadata(self, *, Ts: float, nx: int, nu: int, ny: int,
                        state_names: list[str] | None = None,
@@ -172,11 +175,19 @@ class IdentifiedModel(abc.ABC):
             nx: number of states of the form (default the model's).
             Ts: the form's sample period (default the model's).
 
+        ``x0`` and ``P0`` left as None default to the model's :attr:`state_prior` (the mean and
+        covariance of its states along the estimation data) when it has one.
+
         Returns:
             The :class:`StateSpaceForm`.
         """
+        n = self.nx if nx is None else nx
+        prior = self.state_prior
+        if prior is not None and prior[0].shape == (n,):
+            x0 = prior[0].copy() if x0 is None else x0
+            P0 = prior[1].copy() if P0 is None else P0
         return StateSpaceForm(
-            f=f, h=h, nx=self.nx if nx is None else nx, Q=Q, R=R, S=S, x0=x0, P0=P0,
+            f=f, h=h, nx=n, Q=Q, R=R, S=S, x0=x0, P0=P0,
             Ts=self.Ts if Ts is None else Ts, nu=self.nu, state_names=self.state_names,
             input_names=self.input_names, output_names=self.output_names, name=self.name,
             source=ModelSource(self, dict(kwargs), f, h))
@@ -225,6 +236,46 @@ class IdentifiedModel(abc.ABC):
             if x0a.shape != (self.nx,):
                 raise ValueError(f"'x0' must have shape ({self.nx},); got {np.shape(x0)}")
         return [x0a] * n_exp
+
+    def record_state_prior(self, data: IOData, x0: Any = "estimate") -> None:
+        """Set :attr:`state_prior` from the states along ``data`` (the estimation data).
+
+        A filter started on a new record knows nothing of that record's initial state but
+        where the system usually is: the prior of the state at the first sample is the spread
+        of the states over typical operation. The states are those of the model's free run
+        from its estimated initial state on each experiment (the states the model's
+        state-space form uses), pooled over all samples; their mean becomes the default ``x0``
+        and their covariance, with eigenvalues floored at 1e-9 of the largest so that it is
+        positive definite, the default ``P0`` of :meth:`state_space`. A small default ``P0``
+        (the identity, MATLAB's) is narrower than the motion of most machines: the filter then
+        trusts a start that is tens of units off and takes hundreds of samples to recover.
+
+        Args:
+            data: the estimation data.
+            x0: the initial states of the free run (``simulate``'s ``x0``; default
+                ``"estimate"``, a model that has estimated its own passes None).
+
+        Example:
+            >>> m.record_state_prior(est)                  # doctest: +SKIP
+            >>> mean, cov = m.state_prior                  # doctest: +SKIP
+        """
+        self.state_prior = None
+        try:
+            _, xs = self.simulate(data, x0=x0, return_states=True)
+        except (ValueError, FloatingPointError):
+            return
+        X = np.concatenate([np.asarray(x, float).reshape(len(x), -1) for x in xs], axis=0)
+        X = X[np.all(np.isfinite(X), axis=1)]
+        if X.shape[0] < 2 or X.shape[1] == 0:
+            return
+        mean = X.mean(axis=0)
+        C = np.atleast_2d(np.cov(X, rowvar=False))
+        w, V = np.linalg.eigh(0.5 * (C + C.T))
+        top = float(max(w.max(), 0.0))
+        if not top > 0:
+            return
+        C = (V * np.maximum(w, 1e-9 * top)) @ V.T
+        self.state_prior = (mean, 0.5 * (C + C.T))
 
     def _check_data(self, data: IOData, *, need_outputs: bool = True) -> None:
         """Raise if ``data``'s channels differ from the model's."""
@@ -290,6 +341,9 @@ def model_meta_state(model: IdentifiedModel, arrays: dict[str, np.ndarray]) -> d
     meta["name"] = str(model.name)
     arrays["Ts"] = np.array(model.Ts, dtype=float)
     arrays["noise_variance"] = np.asarray(model.noise_variance, dtype=float)
+    if model.state_prior is not None:
+        arrays["state_prior_mean"] = np.asarray(model.state_prior[0], dtype=float)
+        arrays["state_prior_cov"] = np.asarray(model.state_prior[1], dtype=float)
     meta["report"] = report_to_state(model.report, "report", arrays)
     return meta
 
@@ -306,4 +360,8 @@ def restore_model_meta(model: IdentifiedModel, meta: dict[str, Any],
     model.name = str(meta["name"])
     model.Ts = float(arrays["Ts"])
     model.noise_variance = np.array(arrays["noise_variance"], dtype=float)
+    # Files written before the state prior existed have none (the forms then start at rest).
+    model.state_prior = ((np.array(arrays["state_prior_mean"], dtype=float),
+                          np.array(arrays["state_prior_cov"], dtype=float))
+                         if "state_prior_mean" in arrays else None)
     model.report = report_from_state(meta.get("report"), arrays, "report")

@@ -59,6 +59,9 @@ class TuneInfo:
         n_skipped: samples whose measurement was due but held NaN (skipped as the filters
             skip them; a warning says so when it is non-zero).
         theta: the optimal parameter vector.
+        finite_differences: the filter's JAX derivative was not finite somewhere (a singular
+            covariance in the square-root UKF) and central differences of the objective stood
+            in for it there.
     """
 
     objective: str
@@ -71,6 +74,7 @@ class TuneInfo:
     n_corrections: int
     n_skipped: int
     theta: np.ndarray
+    finite_differences: bool = False
 
 
 def _tril_size(n: int) -> int:
@@ -257,34 +261,61 @@ def tune_noise(
     arrays = [(jnp.asarray(y), jnp.asarray(u)) for y, u, _ in recs]
     n_fin = sum(int(np.sum(np.all(np.isfinite(y), axis=1))) for y, _, _ in recs)
 
-    def value(th: jax.Array, scale: jax.Array, obj: str) -> jax.Array:
+    def both(th: jax.Array, scale: jax.Array) -> jax.Array:
+        """[mean negative log-likelihood per correction, mean squared prediction error]."""
         Lq, Lr = par.factors(th)
         Lq, Lr = jnp.exp(scale) * Lq, jnp.exp(scale) * Lr
         snoise, mnoise, _ = _noise_arrays(Lq, Lr, C, ny)
         params = Params(snoise, mnoise, jitter)
-        total = jnp.zeros(())
+        nll = jnp.zeros(())
+        sse = jnp.zeros(())
         bad = jnp.zeros((), bool)
         for Y, U in arrays:
             outs = run(params, (mnoise,), rates, st0, Y, U, ())
             yhat, ll, status = outs[4], outs[5], outs[6]
             bad = bad | jnp.any(status != 0)
-            if obj == "loglik":
-                total = total - jnp.sum(ll)
-            else:
-                err = jnp.where(jnp.isfinite(Y), Y - yhat, 0.0)
-                total = total + jnp.sum(err * err)
-        total = total / (n_corr if obj == "loglik" else n_fin)
+            nll = nll - jnp.sum(ll)
+            err = jnp.where(jnp.isfinite(Y), Y - yhat, 0.0)
+            sse = sse + jnp.sum(err * err)
+        total = jnp.stack([nll / n_corr, sse / n_fin])
         return jnp.where(bad | ~jnp.isfinite(total), jnp.inf, total)
 
-    vg = jax.jit(jax.value_and_grad(value, argnums=(0, 1)), static_argnums=2)
-    zero = jnp.zeros(())
+    # One compiled gradient per objective, by reverse mode through the whole-record scan.
+    which = {"loglik": 0, "prediction": 1}
+    rev = {k: jax.jit(jax.value_and_grad(lambda t, sc, k=k: both(t, sc)[k], argnums=(0, 1)))
+           for k in (0, 1)}
 
-    def guarded(call: Any) -> Any:
+    def vg(th: jax.Array, scale: jax.Array, obj: str) -> tuple[Any, tuple[Any, Any]]:
+        return rev[which[obj]](th, scale)
+
+    both_jit = jax.jit(both)
+
+    def v_only(th: jax.Array, scale: jax.Array, obj: str) -> Any:
+        return both_jit(th, scale)[which[obj]]
+
+    zero = jnp.zeros(())
+    fd_used = [False]
+
+    def guarded(call: Any, value_at: Any) -> Any:
         big = [np.inf]
 
         def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
-            v, g = call(th)
+            if fd_used[0]:
+                v, g = value_at(th), np.full(th.shape, np.nan)
+            else:
+                v, g = call(th)
             v, g = float(v), np.asarray(g, float)
+            if np.isfinite(v) and not np.all(np.isfinite(g)):
+                # The filter ran but its derivative did not (the square-root UKF differentiates
+                # QR and Cholesky factors, whose derivatives do not exist where a covariance is
+                # singular, as K Λ Kᵀ is): central differences of the value instead.
+                fd_used[0] = True
+                g = np.zeros_like(th)
+                for i in range(th.size):
+                    step = 1e-4 * max(1.0, abs(float(th[i])))
+                    e = np.zeros_like(th)
+                    e[i] = step
+                    g[i] = (float(value_at(th + e)) - float(value_at(th - e))) / (2 * step)
             if not np.isfinite(v) or not np.all(np.isfinite(g)):
                 # A trial point where the filter failed: a large value sends the line search
                 # back (the filter's checks are not loosened).
@@ -298,7 +329,7 @@ def tune_noise(
         v, (g, _) = vg(jnp.asarray(th), zero, objective)
         return v, g
 
-    fun = guarded(fun_theta)
+    fun = guarded(fun_theta, lambda th: v_only(jnp.asarray(th), zero, objective))
     v0 = float(vg(jnp.asarray(par.theta0), zero, objective)[0])
     if not np.isfinite(v0):
         raise ValueError(
@@ -315,7 +346,11 @@ def tune_noise(
             v, (_, g) = vg(jnp.asarray(th), jnp.asarray(sv[0]), "loglik")
             return v, np.reshape(g, (1,))
 
-        so = sopt.minimize(guarded(fun_scale), np.zeros(1), jac=True, method="L-BFGS-B",
+        def scale_value(sv: np.ndarray) -> Any:
+            return v_only(jnp.asarray(th), jnp.asarray(sv[0]), "loglik")
+
+        so = sopt.minimize(guarded(fun_scale, scale_value), np.zeros(1), jac=True,
+                           method="L-BFGS-B",
                            options={"maxiter": int(max_iter)})
         scale = float(so.x[0])
     Lq, Lr = (np.exp(scale) * np.asarray(a) for a in par.factors(jnp.asarray(th)))
@@ -326,5 +361,6 @@ def tune_noise(
     if not return_info:
         return new
     info = TuneInfo(objective, v0, float(min(opt.fun, v0)), int(opt.nit), bool(opt.success),
-                    str(opt.message), int(th.size), n_corr, n_skip, np.asarray(th))
+                    str(opt.message), int(th.size), n_corr, n_skip, np.asarray(th),
+                    fd_used[0])
     return new, info

@@ -277,6 +277,8 @@ def nlgreyest(
         report.parameter_std = _std_by_name(model, free_p, std_all[:n_tp])
         new.covariance = cov
     new.report = report
+    # The states along the record from the initial states just estimated.
+    new.record_state_prior(data, x0=None)
     return new
 
 

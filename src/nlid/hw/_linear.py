@@ -665,6 +665,7 @@ def arx(data: IOData, orders: Sequence[Any], *, name: str = "") -> PolynomialMod
                             termination="Linear least squares (closed form).",
                             elapsed_s=time.perf_counter() - t0, data_name=data.name, skip=n0)
     m.report.noise_variance = np.array([[lam]])
+    m.record_state_prior(data)
     return m
 
 
@@ -813,6 +814,7 @@ def oe(data: IOData, orders: Sequence[Any], *, integrator: bool = False, search:
                             termination=res.termination, elapsed_s=time.perf_counter() - t0,
                             loss_history=res.history, data_name=data.name)
     m.noise_variance = m.report.noise_variance
+    m.record_state_prior(data)
     return m
 
 

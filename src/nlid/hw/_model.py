@@ -654,6 +654,7 @@ def nlhw(data: IOData, orders: Sequence[Any],
         m.process_noise_variance = m.estimate_process_noise(data)
     report.elapsed_s = time.perf_counter() - t0
     m.report = report
+    m.record_state_prior(data)
     return m
 
 

@@ -206,6 +206,7 @@ def nlarx(
     _finish(model, data, ys, us, focus=focus, search=search if needs_search else "none",
             iterations=iterations, n_fev=n_fev, termination=termination, history=history,
             elapsed=time.perf_counter() - t_start)
+    model.record_state_prior(data)
     return model
 
 
