@@ -32,7 +32,10 @@ def _models() -> dict[str, nlid.NeuralStateSpace]:
                                  output_network=nlid.MLP([4], "sigmoid"), key=1,
                                  state_init="random",
                                  state_names=["p", "v"], name="disc")
-    trained = nlid.nlssest(d, disc, epochs=3, learning_rate=0.01, window=20, progress=False)
+    # Three epochs from random weights: a model worth saving for the test, not for use (its
+    # report says so, and the warning text in report.termination must survive the round trip).
+    with pytest.warns(nlid.EstimationWarning, match="far worse than a constant output"):
+        trained = nlid.nlssest(d, disc, epochs=3, learning_rate=0.01, window=20, progress=False)
     plain = nlid.NeuralStateSpace(2, 1, Ts=0.1, state_network=nlid.MLP([5, 3], "relu", "he",
                                                                         "ones"),
                                   key=2, residual=False, name="plain")

@@ -53,6 +53,8 @@ from .core._compare import CompareResult as CompareResult
 from .core._compare import compare as compare
 from .blocks._mlp import MLP as MLP
 from .core._report import EstimationReport as EstimationReport
+from .core._failure import EstimationError as EstimationError
+from .core._failure import EstimationWarning as EstimationWarning
 from .core._serialize import load as load
 
 # nonlinear ARX

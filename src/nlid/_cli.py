@@ -5,11 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
 __all__ = ["main"]
+
+_default_showwarning = warnings.showwarning
 
 
 def _csv_list(text: str | None) -> list[str] | None:
@@ -401,14 +404,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None else argv)))
     try:
-        return _dispatch(parser, args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return _dispatch(parser, args)
     except KeyboardInterrupt:
         print("nlid: interrupted", file=sys.stderr)
         return 130
     except (ValueError, TypeError, KeyError, IndexError, ArithmeticError, OSError) as err:
         # Anything the library refuses (its messages name the problem) ends as one line;
         # numpy.linalg.LinAlgError is a ValueError.
+        import nlid
+
+        if isinstance(err, nlid.EstimationError):
+            raise SystemExit(f"nlid: estimation failed: {err}") from None
         raise SystemExit(f"nlid: error: {err}") from None
+
+
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: TextIO | None = None, line: str | None = None) -> None:
+    """An estimation warning as one ``nlid: warning: ...`` line (no source line); others as usual.
+    """
+    import nlid
+
+    if issubclass(category, nlid.EstimationWarning):
+        print(f"nlid: warning: {message}", file=sys.stderr if file is None else file)
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
 
 
 def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:

@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from ._failure import EstimationError, ResidualLayout
+
 __all__ = ["least_squares", "LSQResult"]
 
 Method = Literal["lm", "gn", "gna", "auto", "trf"]
@@ -110,6 +112,7 @@ def least_squares(
     xtol: float = 1e-6,
     progress: bool = True,
     desc: str = "estimation",
+    layout: ResidualLayout | None = None,
 ) -> LSQResult:
     """Minimise ``mean(residual_fn(θ)²)`` (plus regularisation) by a Gauss-Newton-type search.
 
@@ -127,9 +130,17 @@ def least_squares(
         xtol: stop when ``‖Δθ‖ <= xtol (xtol + ‖θ‖)`` (StepTolerance).
         progress: show a tqdm bar with the loss per iteration.
         desc: label of the progress bar.
+        layout: what the residuals are (subject, samples per experiment, advice), for the
+            messages of a failed start; by default the residuals are named by index.
 
     Returns:
         :class:`LSQResult`.
+
+    Raises:
+        ValueError: bad arguments (method, bounds, a non-finite ``theta0``, residual shapes).
+        EstimationError: the residuals are non-finite at ``theta0``, their squares overflow
+            there, or the Jacobian is non-finite at a point the search reached; the message
+            names the first bad sample (see ``layout``).
     """
     if method not in _METHODS:
         raise ValueError(f"'method' must be one of {_METHODS}; got {method!r}")
@@ -174,14 +185,28 @@ def least_squares(
     if m == 0:
         raise ValueError("'residual_fn' returned no residuals")
     sm = np.sqrt(m)
+    lay = layout if layout is not None else ResidualLayout((m,))
     if not np.all(np.isfinite(r0)):
-        raise ValueError(
-            f"the residuals at the initial parameters hold {int(np.sum(~np.isfinite(r0)))} "
-            "non-finite value(s); the model diverges or the data hold NaN"
+        n_bad = int(np.sum(~np.isfinite(r0)))
+        raise EstimationError(
+            f"{lay.subject} from the start values diverges (non-finite at "
+            f"{lay.where(int(np.argmax(~np.isfinite(r0))))}; {n_bad} of {m} residuals): "
+            f"{lay.hint}"
         )
 
     def aug(r: np.ndarray, th: np.ndarray) -> np.ndarray:
         return np.concatenate([r / sm, L @ (th - theta_star)])
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        rho0 = aug(r0, theta)
+        V0 = float(rho0 @ rho0)
+    if not np.isfinite(V0):
+        # Finite residuals whose squares overflow: the search could not compare costs.
+        k = int(np.argmax(np.abs(r0)))
+        raise EstimationError(
+            f"{lay.subject} from the start values diverges (its error reaches "
+            f"{abs(r0[k]):.3g} at {lay.where(k)} and the criterion overflows): {lay.hint}"
+        )
 
     def cost_of(th: np.ndarray) -> tuple[float, np.ndarray]:
         r = resid(th)
@@ -198,15 +223,22 @@ def least_squares(
         Jr = np.asarray(J_jit(jnp.asarray(th)))
         if Jr.shape != (m, p):
             raise ValueError(f"the Jacobian has shape {Jr.shape}; expected ({m}, {p})")
+        if not np.all(np.isfinite(Jr)):
+            row = int(np.argmax(~np.all(np.isfinite(Jr), axis=1)))
+            when = ("at the start values" if counts["jev"] == 1
+                    else f"after {counts['jev'] - 1} iteration(s)")
+            raise EstimationError(
+                f"the derivatives of {lay.subject} with respect to the parameters are "
+                f"non-finite {when} (first at {lay.where(row)}): the model overflows or is not "
+                f"differentiable at these values; {lay.hint}"
+            )
         return Jr, np.vstack([Jr / sm, L])
 
     if method == "trf":
         return _trf(resid, jac, theta, lo, hi, aug, max_iter, ftol, xtol, counts, t_start,
                     progress, desc)
 
-    r = r0
-    rho = aug(r, theta)
-    V = float(rho @ rho)
+    r, rho, V = r0, rho0, V0
     history = [V]
     delta = 1e-3  # LM damping (LMStartValue)
     gamma = 1e-4  # gna eigenvalue tolerance (InitialGnaTolerance)
@@ -217,8 +249,6 @@ def least_squares(
     try:
         for it in range(1, max_iter + 1):
             Jr, Ja = jac(theta)
-            if not np.all(np.isfinite(Ja)):
-                raise ValueError(f"the Jacobian holds non-finite values at iteration {it}")
             g = Ja.T @ rho
             H = Ja.T @ Ja
             if np.max(np.abs(g)) <= 1e-14 * max(1.0, V):

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..core._failure import EstimationError, ResidualLayout, review_estimate
 from ..core._optim import least_squares
 from ..core._report import build_report
 from ..data._data import IOData
@@ -38,6 +39,15 @@ from ._simulate import SimulationError, _data_key, _describe_failure
 __all__ = ["nlgreyest"]
 
 _SEARCHES = ("lm", "gn", "gna", "auto", "trf")
+_HINT = "choose other initial parameter values or bounds"
+
+
+class StartSimulationError(SimulationError, EstimationError):
+    """The solver fails on the initial model: a simulation failure that stops the estimation.
+
+    Both a :class:`SimulationError` (what happened, with the time) and an
+    :class:`nlid.EstimationError` (why the estimation stopped), so either can be caught.
+    """
 
 
 def _free_initial_mask(model: GreyBox, n_exp: int, mode: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -98,8 +108,15 @@ def nlgreyest(
         parameter covariance and std), ``noise_variance`` and ``covariance``.
 
     Raises:
-        ValueError: bad arguments, data that do not match the model, or a model that cannot be
-            simulated at the initial parameters (with the time where the solver failed).
+        ValueError: bad arguments or data that do not match the model.
+        EstimationError: the simulation (or prediction) from the initial values overflows or
+            becomes non-finite (the message names the first sample); when the ODE solver fails
+            on the initial model, the error is also a :class:`nlid.SimulationError` and names
+            the time where it failed.
+
+    Warns:
+        EstimationWarning: the estimated model fits the estimation data far below 0 % (e.g. an
+            unstable model found from an unstable start); ``report.termination`` says the same.
     """
     t_start = time.perf_counter()
     if not isinstance(model, GreyBox):
@@ -207,23 +224,25 @@ def nlgreyest(
             parts.append(jnp.where(jnp.all(codes[e] == 0), r, jnp.nan))
         return jnp.concatenate(parts)
 
+    layout = ResidualLayout(tuple(y.shape[0] for y in y_np), model.ny,
+                            subject="the prediction" if correct else "the simulation",
+                            hint=_HINT)
     try:
         res = least_squares(
             residual_fn, theta0, method=search, max_iter=max_iter, lower=lower, upper=upper,
             regularization=reg, jac_fn=jax.jacfwd(residual_fn), ftol=ftol, xtol=xtol,
-            progress=progress, desc="nlgreyest",
+            progress=progress, desc="nlgreyest", layout=layout,
         )
-    except ValueError as err:
-        if "initial parameters" not in str(err):
-            raise
-        # Say where the initial model fails (compiled only in this case, to keep the normal
-        # path at one compilation of the residual and one of its Jacobian).
+    except EstimationError:
+        # Say where the solver fails on the initial model, if it does (compiled only in this
+        # case, to keep the normal path at one compilation of the residual and of its Jacobian).
         _, codes0 = jax.jit(simulate_all)(jnp.asarray(theta0))
         for e, c in enumerate(codes0):
             msg = _describe_failure(np.asarray(c), t0s[e], Ts, e, n_exp)
             if msg is not None:
-                raise SimulationError(
-                    f"the initial model cannot be simulated on the data: {msg}") from None
+                raise StartSimulationError(
+                    f"the initial model cannot be simulated on the data: {msg}: {_HINT}"
+                ) from None
         raise
     theta = np.clip(res.theta, lower, upper)
 
@@ -263,6 +282,7 @@ def nlgreyest(
         elapsed_s=time.perf_counter() - t_start, loss_history=res.history,
         data_name=data.name,
     )
+    review_estimate(report, y_np, yhats, hint=_HINT)
     names = _theta_names(model, free_p, free_x_idx, n_exp)
     report.parameter_names = names
     new.noise_variance = report.noise_variance

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..core._failure import EstimationError, ResidualLayout, review_estimate
 from ..core._model_base import (
     IdentifiedModel,
     is_simulation_horizon,
@@ -52,7 +53,7 @@ from ..core._statespace import StateSpaceForm
 from ..data._data import IOData
 from ..data._validation import as_float_array, as_matrix, check_finite, check_psd, optional_array
 
-__all__ = ["PolynomialModel", "arx", "oe"]
+__all__ = ["PolynomialModel", "arx", "oe", "fit_oe", "unstable_poles"]
 
 
 # --------------------------------------------------------------------------- JAX filter core
@@ -626,6 +627,11 @@ def arx(data: IOData, orders: Sequence[Any], *, name: str = "") -> PolynomialMod
 
     Returns:
         :class:`PolynomialModel` with ``report`` (prediction focus).
+
+    Raises:
+        ValueError: invalid orders or too few usable samples.
+        EstimationError: the least-squares criterion overflows (data of magnitude ~1e154 and
+            above).
     """
     t0 = time.perf_counter()
     data = _check_io(data)
@@ -653,8 +659,16 @@ def arx(data: IOData, orders: Sequence[Any], *, name: str = "") -> PolynomialMod
         b[nk[i]:nk[i] + nb[i]] = theta[pos:pos + nb[i]]
         Bs.append(b)
         pos += nb[i]
-    E = Y - Phi @ theta
-    lam = float(E @ E) / (E.size - d)
+    with np.errstate(over="ignore", invalid="ignore"):
+        E = Y - Phi @ theta
+        lam = float(E @ E) / (E.size - d)
+    if not (np.all(np.isfinite(theta)) and np.isfinite(lam)):
+        # Squares above ~1.8e308 overflow in float64; nothing about the model is wrong.
+        peak = max(float(np.max(np.abs(y))) for y in data.ys + data.us)
+        raise EstimationError(
+            f"the least-squares criterion of the ARX fit is not finite: the data reach "
+            f"{peak:.3g} and their squares overflow; scale the data (e.g. IOData.normalize())"
+        )
     m = PolynomialModel(A, Bs, None, data.Ts, noise_variance=lam, input_names=data.input_names,
                         output_names=data.output_names, input_units=data.input_units,
                         output_units=data.output_units, name=name,
@@ -665,10 +679,13 @@ def arx(data: IOData, orders: Sequence[Any], *, name: str = "") -> PolynomialMod
                             termination="Linear least squares (closed form).",
                             elapsed_s=time.perf_counter() - t0, data_name=data.name, skip=n0)
     m.report.noise_variance = np.array([[lam]])
+    review_estimate(m.report, data.ys, yhats, skip=n0, hint="choose other orders")
     return m
 
 
 # --------------------------------------------------------------------------- OE
+_OE_HINT = "start from a stable 'init' or choose other orders"
+
 def _stabilise(a: np.ndarray) -> np.ndarray:
     """Reflect roots of a monic polynomial in q^-1 outside the unit circle into it."""
     if a.size <= 1:
@@ -765,6 +782,27 @@ def oe(data: IOData, orders: Sequence[Any], *, integrator: bool = False, search:
         TypeError: non-IOData ``data``, non-integer orders, a non-bool ``integrator`` or an
             ``init`` that is not a PolynomialModel with the data's inputs.
         ValueError: invalid orders, too few samples or an unknown ``initial_state``.
+        EstimationError: the simulation from the start (``init``, or the ARX start) overflows
+            or becomes non-finite on the data; the message names the first sample.
+
+    Warns:
+        EstimationWarning: the estimated ``F`` is unstable, or the model's simulation diverges
+            or fits the data far below 0 %; ``report.termination`` says the same.
+    """
+    m, yhats = fit_oe(data, orders, integrator=integrator, search=search, max_iter=max_iter,
+                      init=init, initial_state=initial_state, progress=progress, name=name)
+    review_estimate(m.report, data.ys, yhats, hint=_OE_HINT,
+                    findings=unstable_poles(m._F, integrator, "F"))
+    return m
+
+
+def fit_oe(data: IOData, orders: Sequence[Any], *, integrator: bool = False, search: str = "lm",
+           max_iter: int = 20, init: PolynomialModel | None = None,
+           initial_state: str = "estimate", progress: bool = False, name: str = ""
+           ) -> tuple[PolynomialModel, list[np.ndarray]]:
+    """:func:`oe` without the review of its result: the model and its simulated outputs.
+
+    For estimators that start from an output-error fit and judge only their own result.
     """
     t0 = time.perf_counter()
     data = _check_io(data)
@@ -801,8 +839,10 @@ def oe(data: IOData, orders: Sequence[Any], *, integrator: bool = False, search:
         th, x0s = split(theta)
         return jnp.concatenate([y - x for y, x in zip(ys, sim(th, ws, x0s), strict=True)])
 
+    layout = ResidualLayout(tuple(y.shape[0] for y in data.ys), subject="the simulation",
+                            hint=_OE_HINT)
     res = least_squares(residual, theta0, method=search, max_iter=max_iter, progress=progress,
-                        desc="oe")
+                        desc="oe", layout=layout)
     th_lin, x0s = split(jnp.asarray(res.theta))
     m = _oe_model(np.asarray(th_lin), nb, nf, nk, integrator, data, name)
     m.initial_states = (np.zeros((ne, nx)) if x0s is None
@@ -813,7 +853,34 @@ def oe(data: IOData, orders: Sequence[Any], *, integrator: bool = False, search:
                             termination=res.termination, elapsed_s=time.perf_counter() - t0,
                             loss_history=res.history, data_name=data.name)
     m.noise_variance = m.report.noise_variance
-    return m
+    return m, yhats
+
+
+def unstable_poles(Fs: Sequence[np.ndarray], integrator: bool, what: str) -> list[str]:
+    """A clause per unstable denominator (poles outside the unit circle), for a warning.
+
+    Args:
+        Fs: monic denominators in q^-1, one per input (with the integrator's factor if any).
+        integrator: the factor ``1 - q^-1`` is part of the structure (its pole at z = 1 is not
+            counted).
+        what: the polynomial's name in the message (``"F"``).
+
+    Returns:
+        Clauses such as ``"the estimated F is unstable (pole at |z| = 1.05): its simulation grows
+        without bound"``; empty for stable denominators.
+    """
+    out = []
+    for i, f in enumerate(Fs):
+        f = np.asarray(f, float)
+        if integrator:
+            f = np.polydiv(f, [1.0, -1.0])[0]
+        r = np.abs(np.roots(f)) if f.size > 1 else np.zeros(0)
+        # 1e-6: a pole on the unit circle up to rounding is marginal, not unstable.
+        if r.size and r.max() > 1.0 + 1e-6:
+            of = f" of input {i}" if len(Fs) > 1 else ""
+            out.append(f"the estimated {what}{of} is unstable (pole at |z| = {r.max():.6g}): "
+                       "its simulation grows without bound")
+    return out
 
 
 def _oe_model(theta: np.ndarray, nb, nf, nk, integrator: bool, data: IOData, name: str

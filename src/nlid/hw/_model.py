@@ -67,6 +67,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from ..core._export import CHECK_SOURCE, check_export, export_constants
+from ..core._failure import EstimationError, ResidualLayout, review_estimate
 from ..core._model_base import (
     IdentifiedModel,
     model_meta_state,
@@ -85,8 +86,9 @@ from ._linear import (
     _int_vec,
     _optional_array,
     _split_orders,
+    fit_oe,
     lfilter_states,
-    oe,
+    unstable_poles,
 )
 from ._nonlinearities import (
     NetworkNonlinearity,
@@ -96,6 +98,8 @@ from ._nonlinearities import (
 )
 
 __all__ = ["HammersteinWiener", "nlhw"]
+
+_HW_HINT = "choose other start values of the nonlinearities, other orders or breakpoint_starts"
 
 
 @register
@@ -545,6 +549,12 @@ def nlhw(data: IOData, orders: Sequence[Any],
         ValueError: more than one input, invalid orders or options, an unknown break-point
             placement, or fewer samples than parameters.
         TypeError: a non-bool ``integrator`` or a nonlinearity of the wrong type.
+        EstimationError: a given nonlinearity is non-finite on the data from its start values,
+            or the simulation from the start overflows (the message names the first sample).
+
+    Warns:
+        EstimationWarning: the estimated linear block is unstable, or the model's simulation
+            diverges or fits the data far below 0 %; ``report.termination`` says the same.
     """
     t0 = time.perf_counter()
     data = _check_io(data)
@@ -578,6 +588,14 @@ def nlhw(data: IOData, orders: Sequence[Any],
     u_all = np.concatenate([u[:, 0] for u in data.us])
     fin_first = _initialized(fin, u_all, placements[0])
     ws0 = [fin_first(u) for u in data.us]
+    for e, w in enumerate(ws0):
+        bad = ~np.all(np.isfinite(np.asarray(w)), axis=1)
+        if bad.any():  # a given input nonlinearity that overflows on the data's input range
+            of = f" of experiment {e}" if len(ws0) > 1 else ""
+            raise EstimationError(
+                f"the input nonlinearity from its start values is non-finite at sample "
+                f"{int(np.argmax(bad))}{of} (input {float(data.us[e][np.argmax(bad), 0]):.6g}): "
+                f"{_HW_HINT}")
     if integrator:
         d_w = data.with_records(data.ys, ws0)
     else:
@@ -589,8 +607,8 @@ def nlhw(data: IOData, orders: Sequence[Any],
     if data.n_samples <= n_par:
         raise ValueError(f"the model has {n_par} parameters but the data hold only "
                          f"{data.n_samples} samples")
-    lin0 = oe(d_w, (nb, nf, nk), integrator=integrator, max_iter=max_iter, search=search,
-              initial_state=initial_state, progress=progress)
+    lin0, _ = fit_oe(d_w, (nb, nf, nk), integrator=integrator, max_iter=max_iter,
+                     search=search, initial_state=initial_state, progress=progress)
     x00 = lin0.initial_states  # (n_experiments, nx)
     b0 = lin0._B[0][nk[0]:]
     f0 = lin0._F[0]
@@ -645,6 +663,8 @@ def nlhw(data: IOData, orders: Sequence[Any],
                           focus="simulation", iterations=res.n_iter, n_fev=res.n_fev,
                           termination=_termination(res.termination, won, tried),
                           elapsed_s=0.0, loss_history=res.history, data_name=data.name)
+    review_estimate(report, data.ys, yhats, hint=_HW_HINT,
+                    findings=unstable_poles([ffin], integrator, "linear block's F"))
     m = HammersteinWiener(fin, lin, fout, noise_variance=report.noise_variance, name=name)
     m._integrator = integrator
     m.initial_states = (full[n_head:].reshape(ne, nxl) if initial_state == "estimate"
@@ -707,8 +727,11 @@ def _joint_search(data: IOData, fin: StaticNonlinearity, fout: StaticNonlinearit
     hi_all = np.full(full0.size, np.inf)
     lo_all[:n_in], hi_all[:n_in] = fin.theta_bounds()
     lo_all[n_in + n_lin:n_head], hi_all[n_in + n_lin:n_head] = fout.theta_bounds()
+    layout = ResidualLayout(tuple(y.shape[0] for y in data.ys), subject="the simulation",
+                            hint=_HW_HINT)
     res = least_squares(residual, full0[free], method=search, max_iter=max_iter,
-                        lower=lo_all[free], upper=hi_all[free], progress=progress, desc="nlhw")
+                        lower=lo_all[free], upper=hi_all[free], progress=progress, desc="nlhw",
+                        layout=layout)
     return fin, fout, full0, fixed, free, chain, res
 
 
@@ -745,9 +768,11 @@ def _fit_output_alone(fout: StaticNonlinearity, z_all: jax.Array, y_all: jax.Arr
     th0 = jnp.asarray(fout.theta)
     idx = jnp.asarray(np.flatnonzero(sel))
     lo_o, hi_o = fout.theta_bounds()
+    layout = ResidualLayout((int(y_all.shape[0]),), subject="the output nonlinearity's output",
+                            hint=_HW_HINT)
     r_out = least_squares(lambda th: y_all - fo_fn(th0.at[idx].set(th), z_all),
                           fout.theta[sel], method="lm", max_iter=20, lower=lo_o[sel],
-                          upper=hi_o[sel], progress=False)
+                          upper=hi_o[sel], progress=False, layout=layout)
     th_init = fout.theta
     th_init[sel] = r_out.theta
     return fout.with_theta(th_init)

@@ -17,6 +17,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ..blocks._mapping import LinearFcn, WaveletNetwork
+from ..core._failure import EstimationError, ResidualLayout, review_estimate
 from ..core._optim import least_squares
 from ..core._report import build_report
 from ..data._data import IOData
@@ -52,6 +53,18 @@ def _parse_regularization(reg: Any, theta0: np.ndarray) -> tuple[float, np.ndarr
     R = reg[2] if len(reg) > 2 else None
     star = np.zeros_like(theta0) if nominal == "zero" else theta0.copy()
     return lam, star, R
+
+
+_START_HINT = ("choose another start (init=, other regressors or output function, or an "
+               "existing model)")
+
+
+def _layout(model: NonlinearARX, ys: list[np.ndarray], focus: str) -> ResidualLayout:
+    """The residuals of :func:`_residual_functions`, for the messages of a failed start."""
+    D = model.regressor_set.max_lag
+    return ResidualLayout(tuple(y.shape[0] - D for y in ys), model.ny, first=D,
+                          subject=("the one-step prediction" if focus == "prediction"
+                                   else "the simulation"), hint=_START_HINT)
 
 
 def _residual_functions(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray],
@@ -146,6 +159,17 @@ def nlarx(
     Returns:
         The estimated :class:`NonlinearARX`; ``m.report`` holds fit, MSE, FPE, iterations,
         termination reason and elapsed time.
+
+    Raises:
+        ValueError: bad arguments, or too few usable samples for the regressors.
+        EstimationError: a regressor is non-finite on the data (e.g. a custom function outside
+            its domain), or the one-step prediction (or simulation) from the start is
+            non-finite or overflows; the message names the first sample.
+
+    Warns:
+        EstimationWarning: the estimated model's prediction (or simulation, for
+            ``focus="simulation"``) diverges on the estimation data or fits it far below 0 %;
+            ``report.termination`` says the same.
     """
     t_start = time.perf_counter()
     if not isinstance(data, IOData):
@@ -199,7 +223,7 @@ def nlarx(
         reg = _parse_regularization(regularization, theta0)
         res = least_squares(resid, theta0, method=search, max_iter=int(max_iter),
                             regularization=reg, progress=progress,
-                            desc=f"NLARX ({focus} focus)")
+                            desc=f"NLARX ({focus} focus)", layout=_layout(model, ys, focus))
         model.set_theta(res.theta)
         iterations, n_fev, history = res.n_iter, res.n_fev, res.history
         termination = res.termination
@@ -268,11 +292,13 @@ def _linear_start(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray
             return resid_lin(base.at[idx].set(phi))
 
         res1 = least_squares(resid_plain, th_lin[free], method="lm", max_iter=max_iter,
-                             progress=progress, desc="NLARX linear start (plain lags)")
+                             progress=progress, desc="NLARX linear start (plain lags)",
+                             layout=_layout(lin, ys, "simulation"))
         th_lin = th_lin.copy()
         th_lin[free] = res1.theta
     res = least_squares(resid_lin, th_lin, method="lm", max_iter=max_iter, progress=progress,
-                        desc="NLARX linear start (simulation focus)")
+                        desc="NLARX linear start (simulation focus)",
+                        layout=_layout(lin, ys, "simulation"))
     lin.set_theta(res.theta)
     candidate = []
     for fcn_p, fcn_c, lp, lc in zip(model.parameters, model.constants, lin.parameters,
@@ -298,10 +324,20 @@ def _measured_regressors(model: NonlinearARX, ys: list[np.ndarray], us: list[np.
     rs = model.regressor_set
     D = rs.max_lag
     Rs, Ys = [], []
-    for y, u in zip(ys, us, strict=True):
+    for e, (y, u) in enumerate(zip(ys, us, strict=True)):
         X = rs.measured_states(y, u)[:-1]
         ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(y[D:]), axis=1)
-        Rs.append(rs.batch(X[ok], u[D:][ok]))
+        R = rs.batch(X[ok], u[D:][ok])
+        bad = ~np.isfinite(R)
+        if bad.any():  # e.g. a custom function outside its domain (log, sqrt of the data)
+            row, col = (int(v) for v in np.argwhere(bad)[0])
+            of = f" of experiment {e}" if len(ys) > 1 else ""
+            raise EstimationError(
+                f"the regressor {rs.names[col]!r} is non-finite at sample "
+                f"{int(np.flatnonzero(ok)[row]) + D}{of} of the estimation data, so the start "
+                "(a least-squares fit on the measured regressors) cannot be computed: change the "
+                "regressor or the data")
+        Rs.append(R)
         Ys.append(y[D:][ok])
     return np.concatenate(Rs, axis=0), np.concatenate(Ys, axis=0)
 
@@ -350,16 +386,17 @@ def _finish(model: NonlinearARX, data: IOData, ys: list[np.ndarray], us: list[np
     D = model.max_lag
     one_step = model.predict(data, horizon=1)
     yhat = one_step.ys if focus == "prediction" else model.simulate(data).ys
-    if focus == "simulation" and not all(np.all(np.isfinite(yh)) for yh in yhat):
-        termination += (" The free-run simulation of the final model diverges on the estimation "
-                        "data (during the search the fed-back output was limited to the data "
-                        "range widened by its span on each side).")
     d = model.n_params
     model.report = build_report(
         ys, yhat, n_params=d, method="NLARX", search=search, focus=focus,
         iterations=iterations, n_fev=n_fev, termination=termination, elapsed_s=elapsed,
         loss_history=history, data_name=data.name, skip=D,
     )
+    hint = _START_HINT
+    if focus == "simulation" and search != "none":
+        hint += ("; during the search the fed-back output was limited to the data range widened "
+                 "by its span on each side, the simulation here is not")
+    review_estimate(model.report, ys, yhat, skip=D, hint=hint, stacklevel=4)
     E = np.concatenate([(y - yh)[D:] for y, yh in zip(ys, one_step.ys, strict=True)], axis=0)
     E = E[np.all(np.isfinite(E), axis=1)]
     n = E.shape[0]

@@ -23,12 +23,20 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from ..core._failure import EstimationError, review_estimate
 from ..core._report import build_report
 from ..data._data import IOData
 from ..data._validation import check_positive
 from ._model import NeuralStateSpace, NSSCore, _as_key
 
 __all__ = ["nlssest", "segment_data"]
+
+_START_HINT = ("initialise the networks differently (another key or smaller weights) or train "
+               "on shorter windows")
+_TRAIN_HINT = ("lower the learning rate, train on shorter windows or initialise the networks "
+               "differently")
+_RESULT_HINT = ("train longer or on longer windows (the report simulates whole experiments), or "
+                "with another learning rate or initialisation")
 
 
 def _int(v: Any, name: str, minimum: int) -> int:
@@ -151,6 +159,14 @@ def nlssest(
         ValueError: sizes or sample times of ``data`` and ``model`` disagree, or an option is
             out of range or inconsistent (e.g. ``patience`` without validation, mini-batches
             without ``key``).
+        EstimationError: the simulation of the initial model diverges on the training segments
+            (the message names the first sample), or the training loss becomes non-finite
+            (unless early stopping has kept finite weights).
+
+    Warns:
+        EstimationWarning: the trained model's simulation of a training experiment diverges or
+            fits it far below 0 %, or the final training loss is above the first epoch's;
+            ``report.termination`` says the same.
 
     Returns:
         The trained model, with ``report`` (fit of the simulated outputs on every training
@@ -262,6 +278,7 @@ def nlssest(
     bar = tqdm(total=epochs, desc="nlssest (adam)", disable=not progress, leave=False,
                dynamic_ncols=True)
     done = 0
+    findings: list[str] = []
     try:
         while done < epochs:
             k = min(epochs_per_call, epochs - done)
@@ -270,16 +287,30 @@ def nlssest(
             params, opt_state, tl, vl = step(params, opt_state, x0, u, y, w, xv, uv, yv, wv,
                                              jnp.asarray(idx), jnp.asarray(bw),
                                              jnp.asarray(active))
+            first_update = float(np.asarray(tl)[0])  # loss of the weights before this call
             tl = np.asarray(tl)[: k * n_batches].reshape(k, n_batches).mean(axis=1)
             train_hist += tl.tolist()
             if validate_last_experiment:
                 # the validation loss before each epoch's first update
                 vl = np.asarray(vl)[: k * n_batches].reshape(k, n_batches)[:, 0]
                 val_hist += vl.tolist()
-            done += k
             if not np.all(np.isfinite(tl)):
-                termination = f"Training loss became non-finite at epoch {done}."
+                epoch = done + int(np.argmax(~np.isfinite(tl))) + 1
+                if done == 0 and not np.isfinite(first_update):
+                    raise EstimationError(_start_failure(model, static, x0, u, w, segs, dt))
+                if patience is None or not best[0] < np.inf:
+                    raise EstimationError(
+                        f"the training diverged: the loss became non-finite at epoch {epoch}"
+                        + (f" (after {train_hist[epoch - 2]:.4g} at epoch {epoch - 1})"
+                           if epoch > 1 else "")
+                        + f", and the weights with it: {_TRAIN_HINT}")
+                termination = (f"Training loss became non-finite at epoch {epoch}; the weights "
+                               f"of epoch {best[2]} (lowest validation loss) are kept.")
+                findings.append(f"the training diverged at epoch {epoch} (non-finite loss); "
+                                f"the weights of epoch {best[2]} are returned")
+                done += k
                 break
+            done += k
             post = {"loss": f"{train_hist[-1]:.4g}"}
             if validate_last_experiment:
                 post["val"] = f"{val_hist[-1]:.4g}"
@@ -295,8 +326,11 @@ def nlssest(
                     break
     finally:
         bar.close()
+    # Training loss of the returned weights (of the batch before their update).
+    final_loss = train_hist[-1]
     if patience is not None and best[0] < np.inf:
         params = best[1]
+        final_loss = train_hist[best[2]]
     core = eqx.combine(params, static)
     trained = model.with_core(core)
     trained.input_names = list(data.input_names)
@@ -317,11 +351,31 @@ def nlssest(
         elapsed_s=time.perf_counter() - t_start, loss_history=train_hist,
         data_name=data.name,
     )
+    review_estimate(trained.report, train_data.ys, sim.ys, findings=findings,
+                    hint=_TRAIN_HINT if findings else _RESULT_HINT,
+                    start_cost=train_hist[0], final_cost=final_loss,
+                    cost_name="training loss")
     trained.noise_variance = trained.report.noise_variance
     dx = np.concatenate([a - b[:, :nx] for a, b in zip(xs, train_data.ys, strict=True)])
     dx = dx[np.all(np.isfinite(dx), axis=1)]
     trained.process_noise = np.atleast_2d(np.cov(dx, rowvar=False)) if len(dx) > 1 else None
     return trained
+
+
+def _start_failure(model: NeuralStateSpace, static: NSSCore, x0: jax.Array, u: jax.Array,
+                   w: jax.Array, segs: list[tuple[int, int, int]], dt: float) -> str:
+    """Where the initial model's simulation of the training segments turns non-finite."""
+    params, _ = eqx.partition(model.core, eqx.is_inexact_array)
+    core = eqx.combine(params, static)
+    _, yhat = jax.jit(jax.vmap(core.simulate, in_axes=(0, 0, None)))(x0, u, dt)
+    bad = (~np.isfinite(np.asarray(yhat))) & (np.asarray(w) > 0)
+    where = ""
+    if bad.any():
+        j, k = (int(v) for v in np.argwhere(bad.any(axis=2))[0])
+        i, a, _ = segs[j]
+        where = f" (non-finite at sample {a + k} of experiment {i})"
+    return (f"the simulation of the initial model diverges on the training segments{where}: the "
+            f"loss is non-finite before the first update: {_START_HINT}")
 
 
 def _make_losses(static: NSSCore, err_fn: Any, weight_decay: float, dt: float):
