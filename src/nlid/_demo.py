@@ -96,6 +96,7 @@ class _ModelRun:
     tune_on: tuple[Any, Any] | None = None
     filter_fits: dict[str, float] = field(default_factory=dict)
     recipe_fits: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
     filter_rates: dict[str, float] = field(default_factory=dict)
     filter_results: dict[str, Any] = field(default_factory=dict)
     output: int = 0  # which output channel the scopes show
@@ -256,22 +257,20 @@ def _tuned_forms(run: _ModelRun, quick: bool) -> dict[str, Any]:
 
     ``nlid.tune_noise`` minimises the 10-step prediction error of the filter that corrects every
     10th sample (the use below) over one factor on the form's ``Q`` and one on its ``R``. The
-    particle filter takes the UKF's noise; the quick run tunes the EKF only and gives its noise
-    to all three.
+    particle filter takes the UKF's noise. The quick run keeps the forms' own noise.
     """
     import dataclasses
 
     import nlid
 
-    if run.tune_on is None:
-        return {k: run.ss for k in FILTER_KINDS}
+    if run.tune_on is None or quick:
+        return {}
     ss_est, d_est = run.tune_on
     out: dict[str, Any] = {}
-    for kind in ("ekf",) if quick else ("ekf", "ukf"):
+    for kind in ("ekf", "ukf"):
         t = nlid.tune_noise(ss_est, d_est, kind, "scalar", objective="prediction",
-                            correct_every=10, max_iter=15 if quick else 30)
+                            correct_every=10)
         out[kind] = dataclasses.replace(run.ss, Q=t.Q, R=t.R, S=t.S)
-    out.setdefault("ukf", out["ekf"])
     out["pf"] = out["ukf"]
     return out
 
@@ -288,29 +287,40 @@ def _filters(run: _ModelRun, quick: bool, rep: _Report, key: int) -> None:
         opts: dict[str, Any] = {}
         if kind == "pf":
             opts = {"n_particles": 200 if quick else 1000, "key": key}
-        try:
-            recipe = nlid.run_filter(nlid.estimator(run.ss, kind, **opts), d, correct_every=10)
-            run.recipe_fits[kind] = float(recipe.fit_percent[run.output])
-        except nlid.FilterDivergedError:
-            run.recipe_fits[kind] = float("nan")
-        filt = nlid.estimator(tuned[kind], kind, **opts)
-        res = nlid.run_filter(filt, d, correct_every=10)
-        # Throughput of the compiled filter: time a second, identical run.
-        t0 = time.perf_counter()
-        nlid.run_filter(filt, d, correct_every=10)
-        elapsed = time.perf_counter() - t0
-        run.filter_results[kind] = res
-        run.filter_fits[kind] = float(res.fit_percent[run.output])
-        run.filter_rates[kind] = d.N / elapsed
+        run.recipe_fits[kind] = float("nan")
+        res = filt = None
+        forms = [("own", run.ss)] + ([("learned", tuned[kind])] if kind in tuned else [])
+        for which, form in forms:
+            f = nlid.estimator(form, kind, **opts)
+            try:
+                r = nlid.run_filter(f, d, correct_every=10)
+            except nlid.FilterDivergedError as exc:
+                # Reported, not hidden: the table shows "diverges" and the note says where.
+                run.notes.append(f"{kind.upper()} with the {which} noise: {exc}")
+                continue
+            if which == "own":
+                run.recipe_fits[kind] = float(r.fit_percent[run.output])
+            res, filt = r, f  # the learned noise's run, when it ran, is the one shown
         ax.plot(d.time, d.y[:, run.output], color="0.3", lw=1, label="measured")
-        ax.plot(d.time, res.outputs[:, run.output], lw=1,
-                label=f"{kind.upper()} 10-step prediction ({run.filter_fits[kind]:.2f}%)")
+        if res is None or filt is None:
+            run.filter_fits[kind] = run.filter_rates[kind] = float("nan")
+        else:
+            # Throughput of the compiled filter: time a second, identical run.
+            t0 = time.perf_counter()
+            nlid.run_filter(filt, d, correct_every=10)
+            elapsed = time.perf_counter() - t0
+            run.filter_results[kind] = res
+            run.filter_fits[kind] = float(res.fit_percent[run.output])
+            run.filter_rates[kind] = d.N / elapsed
+            ax.plot(d.time, res.outputs[:, run.output], lw=1,
+                    label=f"{kind.upper()} 10-step prediction ({run.filter_fits[kind]:.2f}%)")
         ax.set_ylabel(d.output_names[run.output], fontsize=8)
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("Time (seconds)")
+    noise = "noise learned from the estimation data" if tuned else "the form's own noise"
     axes[0].set_title(f"{run.label}: 10-step-ahead estimation (correct every 10th sample, "
-                      "noise learned from the estimation data)")
+                      f"{noise})")
     fig.tight_layout()
     rep.figure(fig, f"{run.key}_scopes", f"{run.label}: measured output and the 10-step-ahead "
                "predictions of the EKF, UKF and particle filter")
@@ -409,9 +419,12 @@ def run_demo(
         log(f"=== {k}: EKF, UKF and particle filter, 10 steps ahead ===")
         _filters(run, quick, rep, key)
         for kind in FILTER_KINDS:
-            log(f"  {kind.upper()}: 10-step fit {run.filter_fits[kind]:.2f} % with learned "
-                f"noise ({run.recipe_fits[kind]:.2f} % with the form's own), "
+            log(f"  {kind.upper()}: 10-step fit {_pct(run.filter_fits[kind])} % "
+                f"({_pct(run.recipe_fits[kind])} % with the form's own noise), "
                 f"{run.filter_rates[kind]:.0f} samples/s")
+        for note in run.notes:
+            log(f"  note: {note}")
+            rep.pre(note)
         runs.append(run)
 
     header = (["model", "fit to estimation data %", "validation fit (simulation) %",
@@ -422,13 +435,18 @@ def run_demo(
     rows = [[r.label, _pct(r.fit_est), _pct(r.fit_val), _pct(r.fit_val_10)]
             + [f"{_pct(r.filter_fits[k])} ({_pct(r.recipe_fits[k])})" for k in FILTER_KINDS]
             + [f"{r.est_time:.1f}"]
-            + [f"{r.filter_rates[k]:.0f}" for k in FILTER_KINDS] for r in runs]
+            + [f"{r.filter_rates[k]:.0f}" if np.isfinite(r.filter_rates[k]) else "-"
+               for k in FILTER_KINDS] for r in runs]
     elapsed = time.perf_counter() - t_all
     # The summary goes right after the data section, above the per-model details.
     noise_note = ("<p>The filters' noise covariances Q and R are learned from the estimation "
                   "data by <code>nlid.tune_noise</code> (the 10-step prediction error of the "
                   "filter that corrects every 10th sample); the fits with each form's own "
-                  "noise (its <code>state_space()</code> recipe) are in brackets.</p>")
+                  "noise (its <code>state_space()</code> recipe) are in brackets.</p>"
+                  if not quick else
+                  "<p>Quick run: the filters use each form's own noise (its "
+                  "<code>state_space()</code> recipe); the full run learns Q and R from the "
+                  "estimation data with <code>nlid.tune_noise</code>.</p>")
     rep.sections[summary_at:summary_at] = ["<h2>Summary</h2>", _table_html(header, rows),
                                            noise_note,
                                            f"<pre>Total time: {elapsed:.1f} s</pre>"]
