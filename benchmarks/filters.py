@@ -12,6 +12,9 @@ Figures (best of several repeats, compile time excluded and reported separately)
   EKF (with the hand-written nonlinear predict its documentation asks for) and UKF;
 * online latency of one predict + correct through the object API (and the fused ``step``), against
   filterpy's per-step calls;
+* the same for the NumPy-only filter module ``nlid.export_filter`` writes (from a NumPy twin of
+  the model written below), timed interleaved with filterpy in the same run, and its largest
+  difference from ``nlid.run_filter`` over the first 2,000 samples;
 * particle-steps per second of the particle filter at 1,000 and 10,000 particles against a
   NumPy-vectorised bootstrap filter written below.
 
@@ -21,8 +24,11 @@ Run: ``python benchmarks/filters.py`` (needs the ``benchmark`` extra: ``pip inst
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -186,6 +192,98 @@ def filterpy_online(m: dict, y: np.ndarray, u: np.ndarray, nl: int, kind: str
             fek.update(y[k], hj, hx)
 
     return run_ekf
+
+
+# ---------------------------------------------------------------------------------------------
+# The exported NumPy filter (nlid.export_filter)
+# ---------------------------------------------------------------------------------------------
+
+
+def numpy_model_source(m: dict) -> str:
+    """The benchmark model as a NumPy module: what a user writes to export the filter of a
+    hand-written form (the four functions, plus the optional value-and-Jacobian pairs the EKF
+    then calls once per step; the same arithmetic as filterpy's hand-written predict)."""
+    def lit(a: np.ndarray) -> str:
+        return f"np.array({np.asarray(a).tolist()!r})"
+
+    return f'''
+import numpy as np
+
+W1 = {lit(m["W1"])}
+W1X = np.ascontiguousarray(W1[:, :{NX}])
+W1U = np.ascontiguousarray(W1[:, {NX}:])
+B = {lit(m["b"])}
+W2 = {lit(m["W2"])}
+EYE = np.eye({NX})
+H = EYE[:1].copy()
+D = np.zeros((1, {NU}))
+
+
+def state_fcn(x, u):
+    return x + W2 @ (1.0 / (1.0 + np.exp(-(W1 @ np.concatenate([x, u]) + B))))
+
+
+def state_jacobian(x, u):
+    s = 1.0 / (1.0 + np.exp(-(W1 @ np.concatenate([x, u]) + B)))
+    ds = (s * (1.0 - s))[:, None]
+    return EYE + W2 @ (ds * W1X), W2 @ (ds * W1U)
+
+
+def state_fcn_and_jacobian(x, u):
+    s = 1.0 / (1.0 + np.exp(-(W1 @ np.concatenate([x, u]) + B)))
+    return x + W2 @ s, EYE + W2 @ ((s * (1.0 - s))[:, None] * W1X)
+
+
+def measurement_fcn(x, u):
+    return x[:1]
+
+
+def measurement_jacobian(x, u):
+    return H, D
+
+
+def measurement_fcn_and_jacobian(x, u):
+    return x[:1], H
+'''
+
+
+def exported_filter(m: dict, f: Callable, h: Callable, kind: str, folder: Path) -> object:
+    """``nlid.export_filter`` of the benchmark model's form, imported."""
+    src = folder / "bench_model.py"
+    src.write_text(numpy_model_source(m))
+    ss = nlid.StateSpaceForm(f, h, NX, m["Q"], m["R"], x0=m["x0"], P0=m["P0"], nu=NU)
+    path = nlid.export_filter(ss, folder / f"bench_{kind}.py", kind, numpy_model=src)
+    spec = importlib.util.spec_from_file_location(f"bench_{kind}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def online_loops(filt: object, y: np.ndarray, u: np.ndarray, nl: int
+                 ) -> tuple[Callable[[], None], Callable[[], None]]:
+    """Loops of ``nl`` predict + correct calls and of ``nl`` fused ``step`` calls on ``filt``."""
+    def online() -> None:
+        for k in range(nl):
+            filt.predict(u[k])
+            filt.correct(y[k], u[k])
+
+    def fused() -> None:
+        for k in range(nl):
+            filt.step(y[k], u[k])
+
+    return online, fused
+
+
+def interleaved_best(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Best time of each function, the functions run in turn in every repeat (so that a busy
+    spell of the machine hits all of them alike)."""
+    best = {k: np.inf for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t)
+    return best
 
 
 # ---------------------------------------------------------------------------------------------
@@ -396,15 +494,7 @@ def main() -> None:
         filt.predict(u[0])
         filt.step(y[0], u[0])
 
-        def online(filt=filt):
-            for k in range(nl):
-                filt.predict(u[k])
-                filt.correct(y[k], u[k])
-
-        def fused(filt=filt):
-            for k in range(nl):
-                filt.step(y[k], u[k])
-
+        online, fused = online_loops(filt, y, u, nl)
         to, tos = best_time(online, opts.repeats)
         tfu, _ = best_time(fused, opts.repeats)
         tfp, _ = best_time(filterpy_online(m, y, u, nl, kind), max(1, opts.repeats - 1))
@@ -412,6 +502,24 @@ def main() -> None:
         rows.append((f"{kind.upper()} online predict+correct (object API)", f"{us:.1f} us",
                      f"{ufp:.1f} us", f"{ufp / us:.1f}x faster  (range {1e6 * to / nl:.1f}-"
                      f"{1e6 * max(tos) / nl:.1f} us; fused step(): {1e6 * tfu / nl:.1f} us)"))
+
+    # --- the exported NumPy filter, online ------------------------------------------------------
+    n_check = 2000
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in ("ekf", "ukf"):
+            mod = exported_filter(m, f, h, kind, Path(tmp))
+            cls = mod.ExportedEKF if kind == "ekf" else mod.ExportedUKF
+            ex_online, ex_step = online_loops(cls(), y, u, nl)
+            tb = interleaved_best({"online": ex_online, "step": ex_step,
+                                   "filterpy": filterpy_online(m, y, u, nl, kind)},
+                                  opts.repeats)
+            run = mod.run_filter(y[:n_check], u[:n_check], EVERY)
+            diff = np.max(np.abs(run.states - results[kind].states[:n_check]))
+            us, ufp = 1e6 * tb["online"] / nl, 1e6 * tb["filterpy"] / nl
+            rows.append((f"{kind.upper()} online predict+correct (exported NumPy)", f"{us:.1f} us",
+                         f"{ufp:.1f} us", f"{ufp / us:.2f}x faster  (fused step(): "
+                         f"{1e6 * tb['step'] / nl:.1f} us; max |x - run_filter| over "
+                         f"{n_check:,} samples = {diff:.1e})"))
 
     # --- particle filter ----------------------------------------------------------------------
     npf = opts.pf_samples

@@ -37,6 +37,7 @@ from .data._resample import resample as resample
 from .filters._common import FilterDivergedError as FilterDivergedError
 from .filters._common import NotPositiveDefiniteError as NotPositiveDefiniteError
 from .filters._estimator import estimator as estimator
+from .filters._export import export_filter as export_filter
 from .filters._kalman import ExtendedKalmanFilter as ExtendedKalmanFilter
 from .filters._kalman import UnscentedKalmanFilter as UnscentedKalmanFilter
 from .filters._measurement import Measurement as Measurement

@@ -35,6 +35,7 @@ from ._version import __version__
 __all__ = [
     "CHECK_SOURCE",
     "check_export",
+    "check_module_path",
     "export_constants",
     "NumpyModuleWriter",
     "ACTIVATION_SOURCE",
@@ -150,6 +151,28 @@ def _wrap(text: str) -> str:
     return "\n".join(textwrap.fill(line, 96) if line else "" for line in text.strip().split("\n"))
 
 
+def check_module_path(path: str | Path) -> Path:
+    """The path of a module to write: a ``.py`` file with a valid module name in a folder.
+
+    Args:
+        path: the file to write.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        ValueError: not a ``.py`` file, not a valid module name, or no such folder.
+    """
+    p = Path(path)
+    if p.suffix != ".py":
+        raise ValueError(f"'path' must name a .py file; got {str(path)!r}")
+    if not p.stem.isidentifier() or keyword.iskeyword(p.stem):
+        raise ValueError(f"'path': {p.stem!r} is not a valid Python module name")
+    if not p.parent.is_dir():
+        raise ValueError(f"'path': folder {str(p.parent)!r} does not exist")
+    return p
+
+
 class NumpyModuleWriter:
     """Collects arrays, constants and source blocks and writes one standalone module.
 
@@ -234,13 +257,7 @@ class NumpyModuleWriter:
         """
         if weights not in ("embed", "npz"):
             raise ValueError(f"'weights' must be 'embed' or 'npz'; got {weights!r}")
-        p = Path(path)
-        if p.suffix != ".py":
-            raise ValueError(f"'path' must name a .py file; got {str(path)!r}")
-        if not p.stem.isidentifier() or keyword.iskeyword(p.stem):
-            raise ValueError(f"'path': {p.stem!r} is not a valid Python module name")
-        if not p.parent.is_dir():
-            raise ValueError(f"'path': folder {str(p.parent)!r} does not exist")
+        p = check_module_path(path)
         npz_name = p.stem + ".npz"
         if weights == "npz":
             np.savez(p.with_name(npz_name), **self._arrays)
