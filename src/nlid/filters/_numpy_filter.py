@@ -194,8 +194,8 @@ class _KalmanFilter:
 
     def __init__(self, model, nx, nu, ny, x0, P0, noise, correlated, jitter):
         fns = tuple(model) + (None, None)
-        self._f, self._fjac, self._h, self._hjac = fns[:4]
         f, fjac, h, hjac = fns[:4]
+        self._f, self._fjac, self._h, self._hjac = f, fjac, h, hjac
         self._fF = fns[4] or (lambda x, u: (f(x, u), fjac(x, u)[0]))
         self._hH = fns[5] or (lambda x, u: (h(x, u), hjac(x, u)[0]))
         self.nx, self.nu, self.ny = int(nx), int(nu), int(ny)
