@@ -158,13 +158,18 @@ def scores(family: str, est: nlid.IOData, val: nlid.IOData | None) -> list[dict[
     return out
 
 
-def run(families: list[str], split: bool) -> list[dict[str, Any]]:
-    """Every family's figures: full-record fit, half-split train / hold-out fits, time."""
+def real_record() -> nlid.IOData:
+    """The decimated real record, or a clear stop when the shared data are absent."""
     folder = shared_data()
     if folder is None:
         raise SystemExit("the shared benchmark data (../shared/data) are absent; set "
                          "NLID_SHARED_DATA to the folder that holds robot_arm_mathworks/")
-    est = load_record(folder)
+    return load_record(folder)
+
+
+def run(families: list[str], split: bool) -> list[dict[str, Any]]:
+    """Every family's figures: full-record fit, half-split train / hold-out fits, time."""
+    est = real_record()
     half = est.N // 2
     table = []
     for fam in families:
@@ -270,11 +275,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     fams: list[str] = [f.strip() for f in args.families.split(",") if f.strip()]
     if args.filters:
-        folder = shared_data()
-        if folder is None:
-            raise SystemExit("the shared benchmark data (../shared/data) are absent; set "
-                             "NLID_SHARED_DATA to the folder that holds robot_arm_mathworks/")
-        est = load_record(folder)
+        est = real_record()
         half = est.N // 2
         print_filter_table([filter_scores(f, est[:half], est[half:]) for f in fams],
                            "the second half (models and noise fitted on the first)")
