@@ -27,9 +27,10 @@ ALLOWED: dict[str, set[str]] = {
     "greybox": {"data", "core"},
     "datasets": {"data"},
     "models": {"data", "core", "greybox"},
+    "scale": {"data", "core"},
     # the application layer: the public face, the command line and the demo
     "app": {"data", "core", "blocks", "filters", "narx", "hw", "nss", "greybox", "datasets",
-            "models"},
+            "models", "scale"},
 }
 FAMILIES = ("narx", "hw", "nss", "greybox")
 

@@ -54,6 +54,28 @@ def test_round_trip_is_exact(tmp_path):
     np.testing.assert_array_equal(d2.child.params["a"], d.child.params["a"])
 
 
+def test_bytes_are_the_file_and_load_back_with_the_same_checks(tmp_path):
+    d = Dummy({"a": np.arange(4.0)}, fn=scale_by_two)
+    blob = ser.save_bytes(d)
+    assert blob == ser.save(d, tmp_path / "m.nlid").read_bytes()
+    with pytest.raises(PermissionError, match="allow_functions"):
+        ser.load_bytes(blob)
+    d2 = ser.load_bytes(bytearray(blob), allow_functions=[__name__])
+    np.testing.assert_array_equal(d2.params["a"], d.params["a"])
+    assert d2.fn is scale_by_two
+    # a flipped byte inside the stored array fails the digest
+    i = blob.index(np.arange(4.0).tobytes()) + 3
+    with pytest.raises(ValueError, match="the nlid bytes (failed its integrity check|is not a "
+                       "readable)"):
+        ser.load_bytes(blob[:i] + bytes([blob[i] ^ 1]) + blob[i + 1:])
+    with pytest.raises(ValueError, match="the nlid bytes is not an nlid model file"):
+        ser.load_bytes(b"time,y\n0,1\n")
+    with pytest.raises(TypeError, match="'data' must be the bytes of an nlid file; got str"):
+        ser.load_bytes("m.nlid")
+    with pytest.raises(TypeError, match="cannot be saved"):
+        ser.save_bytes(object())
+
+
 def test_function_reference_refused_unless_allowed(tmp_path):
     d = Dummy({"a": np.ones(2)}, fn=scale_by_two)
     path = ser.save(d, tmp_path / "f.nlid")

@@ -1,7 +1,8 @@
 """nlid: nonlinear system identification and online state estimation in JAX.
 
 Everything public is importable from here; the folders behind it (``data``, ``core``, ``blocks``,
-``narx``, ``hw``, ``nss``, ``greybox``, ``filters``) hold private modules whose layout may change.
+``narx``, ``hw``, ``nss``, ``greybox``, ``filters``, ``scale``) hold private modules whose layout
+may change.
 
 Importing nlid switches JAX to 64-bit floats for the whole process (``jax_enable_x64``).
 Identification and Kalman filtering need it: Gauss-Newton normal equations, covariance updates
@@ -95,6 +96,11 @@ from .greybox._simulate import SimulationError as SimulationError
 from .greybox._model import predictor_form as predictor_form
 from .greybox._estimate import nlgreyest as nlgreyest
 from .greybox._parameters import Parameter as Parameter
+
+# many fits at once
+from .scale._result import SweepResult as SweepResult
+from .scale._result import SweepRow as SweepRow
+from .scale._sweep import sweep as sweep
 
 # ready-made models and data sets
 from . import datasets as datasets

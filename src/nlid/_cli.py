@@ -1,4 +1,4 @@
-"""The ``nlid`` command line: ``demo``, ``fit`` and ``filter``."""
+"""The ``nlid`` command line: ``demo``, ``fit``, ``sweep`` and ``filter``."""
 
 from __future__ import annotations
 
@@ -64,6 +64,15 @@ def _ts_arg(text: str) -> float | str:
         return text
 
 
+_MODELS = ("arx", "oe", "narx", "hw")
+_SWEEP_HELP = ("Fit one model per point of a grid (a TOML or JSON file) as Dask tasks and print "
+               "the table of fits. The grid file holds lists of values of the model options "
+               "(orders, lags, units, focus, breakpoints, max_iter, model), swept as their "
+               "Cartesian product, or 'points', a list of tables; options not in the grid take "
+               "the values given here.")
+_FOCUS = ("prediction", "simulation")
+
+
 def _add_data_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inputs", help="input channels: comma-separated column or variable names")
     p.add_argument("--outputs", help="output channels: comma-separated column or variable names")
@@ -71,6 +80,24 @@ def _add_data_options(p: argparse.ArgumentParser) -> None:
                    help="sample time: seconds, or the name of the CSV column or MAT variable "
                    "holding it (default for CSV files: the column 'Ts' if there is one; for "
                    "'nlid filter', else the model's sample time)")
+
+
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, choices=list(_MODELS), help="model family")
+    p.add_argument("--orders", default=None,
+                   help="arx: na,nb,nk; oe and hw: nb,nf,nk (default 2,2,1)")
+    p.add_argument("--lags", type=_positive_int, default=4,
+                   help="narx: lags 1..LAGS of every output and input (default 4)")
+    p.add_argument("--units", type=_positive_int, default=5,
+                   help="narx: sigmoid-network units (default 5)")
+    p.add_argument("--focus", choices=list(_FOCUS), default="simulation",
+                   help="narx: estimation focus (default simulation)")
+    p.add_argument("--breakpoints", type=_positive_int, default=10,
+                   help="hw: break points of the piecewise-linear nonlinearities (default 10)")
+    p.add_argument("--max-iter", type=_nonnegative_int, default=20,
+                   help="search iterations (default 20)")
+    p.add_argument("--experiment", type=_nonnegative_int, default=None,
+                   help="use only this experiment of a multi-experiment file")
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -103,24 +130,33 @@ def _build_parser() -> argparse.ArgumentParser:
                          "in the nlid format (load it in Python with nlid.load).")
     fit.add_argument("data", help="data file (.csv, .mat or .npz)")
     _add_data_options(fit)
-    fit.add_argument("--model", required=True, choices=["arx", "oe", "narx", "hw"],
-                     help="model family")
-    fit.add_argument("--orders", default=None,
-                     help="arx: na,nb,nk; oe and hw: nb,nf,nk (default 2,2,1)")
-    fit.add_argument("--lags", type=_positive_int, default=4,
-                     help="narx: lags 1..LAGS of every output and input (default 4)")
-    fit.add_argument("--units", type=_positive_int, default=5,
-                     help="narx: sigmoid-network units (default 5)")
-    fit.add_argument("--focus", choices=["prediction", "simulation"], default="simulation",
-                     help="narx: estimation focus (default simulation)")
-    fit.add_argument("--breakpoints", type=_positive_int, default=10,
-                     help="hw: break points of the piecewise-linear nonlinearities (default 10)")
-    fit.add_argument("--max-iter", type=_nonnegative_int, default=20,
-                     help="search iterations (default 20)")
-    fit.add_argument("--experiment", type=_nonnegative_int, default=None,
-                     help="use only this experiment of a multi-experiment file")
+    _add_model_options(fit)
     fit.add_argument("-o", "--output", required=True,
                      help="model file to write (.nlid); its folder must exist")
+
+    swp = sub.add_parser("sweep", help="fit one model per point of a grid file, in parallel",
+                         description=_SWEEP_HELP)
+    swp.add_argument("grid", help="grid file (.toml or .json)")
+    swp.add_argument("data", help="estimation data file (.csv, .mat or .npz)")
+    _add_data_options(swp)
+    _add_model_options(swp)
+    swp.add_argument("--validation", default=None,
+                     help="validation data file (same channels): every model is simulated on it")
+    where = swp.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, default=None,
+                       help="worker processes of the local cluster (default: one per point, at "
+                       "most one per CPU core)")
+    where.add_argument("--scheduler", default=None,
+                       help="run on the Dask cluster of this scheduler address instead")
+    where.add_argument("--serial", action="store_true",
+                       help="run the points one after another in this process (no Dask)")
+    swp.add_argument("--metric", default=None,
+                     choices=["fit_percent", "validation_fit_percent", "mse", "fpe", "aic",
+                              "bic"],
+                     help="what 'best' means (default: the validation fit with --validation, "
+                     "else aic)")
+    swp.add_argument("-o", "--output", default=None,
+                     help="write the best model to this file (.nlid); its folder must exist")
 
     flt = sub.add_parser("filter", help="run a saved model as an online state estimator",
                          description="Run an EKF, UKF or particle filter built from a saved "
@@ -193,9 +229,36 @@ def _read_data(path: str, inputs: list[str] | None, outputs: list[str] | None,
     raise SystemExit(f"nlid: unsupported data file type {suffix!r} (use .csv, .mat or .npz)")
 
 
-def _cmd_fit(args: argparse.Namespace) -> int:
+def _experiment_data(args: argparse.Namespace, path: str) -> Any:
+    """The data file with the channel options, reduced to ``--experiment`` if given."""
+    d = _read_data(path, _csv_list(args.inputs), _csv_list(args.outputs), args.ts)
+    if args.experiment is not None:
+        if args.experiment >= d.n_experiments:
+            raise SystemExit(f"nlid: --experiment {args.experiment}: the file holds "
+                             f"{d.n_experiments} experiment(s) (0 to {d.n_experiments - 1})")
+        d = d.experiment(args.experiment)
+    return d
+
+
+def _fit_model(d: Any, *, model: str, orders: tuple[int, int, int], lags: int, units: int,
+               focus: str, breakpoints: int, max_iter: int, progress: bool = True) -> Any:
+    """The model of ``nlid fit`` (and of every ``nlid sweep`` point) from its options."""
     import nlid
 
+    if model == "arx":
+        return nlid.arx(d, orders)
+    if model == "oe":
+        return nlid.oe(d, orders, max_iter=max_iter)
+    if model == "hw":
+        return nlid.nlhw(d, orders, nlid.PiecewiseLinear(breakpoints),
+                         nlid.PiecewiseLinear(breakpoints), max_iter=max_iter,
+                         progress=progress)
+    reg = nlid.LinearRegressor(d.output_names + d.input_names, range(1, lags + 1))
+    return nlid.nlarx(d, [reg], nlid.SigmoidNetwork(units), focus=focus, max_iter=max_iter,
+                      progress=progress)
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
     orders = _parse_orders(args.orders, args.model)
     out = Path(args.output)
     if not out.parent.is_dir():  # checked before the fit, so that a long fit is never lost
@@ -203,29 +266,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                          "does not exist")
     if out.is_dir():
         raise SystemExit(f"nlid: cannot write {args.output!r}: it is a folder")
-    d = _read_data(args.data, _csv_list(args.inputs), _csv_list(args.outputs), args.ts)
-    if args.experiment is not None:
-        if args.experiment >= d.n_experiments:
-            raise SystemExit(f"nlid: --experiment {args.experiment}: the file holds "
-                             f"{d.n_experiments} experiment(s) (0 to {d.n_experiments - 1})")
-        d = d.experiment(args.experiment)
+    d = _experiment_data(args, args.data)
     n_min = min(d.N) if isinstance(d.N, list) else d.N
     if n_min < 2 * (sum(orders) + 1):
         raise SystemExit(f"nlid: the data hold {n_min} sample(s), too few to fit a model of "
                          f"orders {','.join(map(str, orders))}")
     t0 = time.perf_counter()
-    if args.model == "arx":
-        m = nlid.arx(d, orders)
-    elif args.model == "oe":
-        m = nlid.oe(d, orders, max_iter=args.max_iter)
-    elif args.model == "hw":
-        m = nlid.nlhw(d, orders, nlid.PiecewiseLinear(args.breakpoints),
-                      nlid.PiecewiseLinear(args.breakpoints), max_iter=args.max_iter)
-    else:
-        lags = range(1, args.lags + 1)
-        reg = nlid.LinearRegressor(d.output_names + d.input_names, lags)
-        m = nlid.nlarx(d, [reg], nlid.SigmoidNetwork(args.units), focus=args.focus,
-                       max_iter=args.max_iter)
+    m = _fit_model(d, model=args.model, orders=orders, lags=args.lags, units=args.units,
+                   focus=args.focus, breakpoints=args.breakpoints, max_iter=args.max_iter)
     print(m)
     try:
         m.save(args.output)
@@ -365,6 +413,109 @@ def _cmd_filter(args: argparse.Namespace) -> int:
             out.close()
 
 
+def _read_grid(path: str) -> Any:
+    """The grid of a TOML or JSON file: a table of lists, or ``points`` (a list of tables)."""
+    import json
+    import tomllib
+
+    p = Path(path)
+    if not p.is_file():
+        raise SystemExit(f"nlid: no such grid file {path!r}")
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".toml":
+            with p.open("rb") as fh:
+                grid: Any = tomllib.load(fh)
+        elif suffix == ".json":
+            grid = json.loads(p.read_text(encoding="utf-8"))
+        else:
+            raise SystemExit(f"nlid: unsupported grid file type {suffix!r} (use .toml or .json)")
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise SystemExit(f"nlid: cannot read the grid file {path!r}: {err}") from None
+    if isinstance(grid, dict) and list(grid) == ["points"]:
+        grid = grid["points"]
+    return grid
+
+
+def _sweep_points(args: argparse.Namespace, grid: Any) -> list[dict[str, Any]]:
+    """The grid points as keyword arguments of ``_fit_model``, each option checked here."""
+    from .scale._grid import grid_points
+
+    checks: dict[str, Any] = {"lags": _positive_int, "units": _positive_int,
+                              "breakpoints": _positive_int, "max_iter": _nonnegative_int}
+    points = []
+    for i, p in enumerate(grid_points(grid)):
+        unknown = sorted(set(p) - {"model", "orders", "focus", *checks})
+        if unknown:
+            raise SystemExit(f"nlid: grid point {i} {p!r}: unknown key(s) {unknown}; a grid "
+                             f"point may set: model, orders, lags, units, focus, breakpoints, "
+                             "max_iter")
+        q = dict(p)
+        for key, choices in (("model", _MODELS), ("focus", _FOCUS)):
+            if key in q and q[key] not in choices:
+                raise SystemExit(f"nlid: grid point {i}: {key} must be one of "
+                                 f"{', '.join(choices)}; got {q[key]!r}")
+        for key, check in checks.items():
+            if key in q:
+                try:
+                    q[key] = check(str(q[key]) if isinstance(q[key], int)
+                                   and not isinstance(q[key], bool) else repr(q[key]))
+                except argparse.ArgumentTypeError as err:
+                    raise SystemExit(f"nlid: grid point {i}: {key}: {err}") from None
+        model = q.get("model", args.model)
+        if "orders" in q:
+            v = q["orders"]
+            text = ",".join(map(str, v)) if isinstance(v, list) else str(v)
+            try:
+                q["orders"] = _parse_orders(text, model)
+            except SystemExit as err:
+                raise SystemExit(f"nlid: grid point {i}: {str(err).removeprefix('nlid: ')}") \
+                    from None
+        points.append(q)
+    return points
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    import functools
+
+    import nlid
+
+    points = _sweep_points(args, _read_grid(args.grid))
+    out = Path(args.output) if args.output else None
+    if out is not None and (not out.parent.is_dir() or out.is_dir()):
+        raise SystemExit(f"nlid: cannot write {args.output!r}: "
+                         + ("it is a folder" if out.is_dir()
+                            else f"the folder {str(out.parent)!r} does not exist"))
+    d = _experiment_data(args, args.data)
+    val = _experiment_data(args, args.validation) if args.validation else None
+    fit = functools.partial(_fit_model, model=args.model,
+                            orders=_parse_orders(args.orders, args.model), lags=args.lags,
+                            units=args.units, focus=args.focus, breakpoints=args.breakpoints,
+                            max_iter=args.max_iter, progress=False)
+    client: Any = "serial" if args.serial else None
+    try:
+        if args.scheduler:
+            from distributed import Client
+
+            client = Client(args.scheduler)
+        try:
+            res = nlid.sweep(fit, points, data=d, validation=val, client=client,
+                             n_workers=args.workers)
+        finally:
+            if args.scheduler:
+                client.close()
+    except ImportError as err:  # dask is an optional dependency
+        raise SystemExit(f"nlid: {err}") from None
+    print(res)
+    if not any(r.ok for r in res):
+        raise SystemExit(f"nlid: every grid point failed; point 0: {res[0].error}")
+    if out is not None:
+        best = res.best(args.metric)
+        res.models[best.index].save(out)
+        print(f"\nBest point {best.index} {best.point} saved to {args.output}")
+    return 0
+
+
 def _join_negative_values(argv: list[str]) -> list[str]:
     """``--orders -1,2,1`` as ``--orders=-1,2,1``, so that our message (not argparse's) answers."""
     out: list[str] = []
@@ -431,6 +582,8 @@ def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         return _cmd_fit(args)
     if args.command == "filter":
         return _cmd_filter(args)
+    if args.command == "sweep":
+        return _cmd_sweep(args)
     parser.print_help()
     return 2
 

@@ -20,16 +20,17 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import io
 import json
 import types
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
-__all__ = ["save", "load", "register", "register_function", "registered_functions",
-           "function_ref", "resolve_function", "FORMAT_VERSION",
+__all__ = ["save", "load", "save_bytes", "load_bytes", "register", "register_function",
+           "registered_functions", "function_ref", "resolve_function", "FORMAT_VERSION",
            "tree_to_arrays", "arrays_to_tree", "pack", "unpack"]
 
 FORMAT_VERSION = 1
@@ -252,16 +253,8 @@ def _digest(meta_bytes: bytes, arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def save(obj: Any, path: str | Path) -> Path:
-    """Write ``obj`` (a registered nlid object) to ``path`` in the nlid format.
-
-    Args:
-        obj: a model or other registered object.
-        path: file path; ``.nlid`` is the conventional suffix.
-
-    Returns:
-        The path written.
-    """
+def _write(obj: Any, fh: BinaryIO) -> None:
+    """The nlid archive of ``obj`` written to the open binary file ``fh``."""
     kind = type(obj).__name__
     if kind not in _REGISTRY:
         raise TypeError(f"objects of type {kind} cannot be saved (not a registered nlid type)")
@@ -274,11 +267,86 @@ def save(obj: Any, path: str | Path) -> Path:
     header = {"format": "nlid", "version": FORMAT_VERSION, "kind": kind, "meta": meta}
     meta_bytes = json.dumps(header, sort_keys=True, allow_nan=True).encode("utf-8")
     digest = _digest(meta_bytes, arrays)
+    np.savez(fh, __meta__=np.frombuffer(meta_bytes, dtype=np.uint8),
+             __sha256__=np.frombuffer(digest.encode(), dtype=np.uint8), **arrays)
+
+
+def save(obj: Any, path: str | Path) -> Path:
+    """Write ``obj`` (a registered nlid object) to ``path`` in the nlid format.
+
+    Args:
+        obj: a model or other registered object.
+        path: file path; ``.nlid`` is the conventional suffix.
+
+    Returns:
+        The path written.
+    """
     path = Path(path)
     with open(path, "wb") as fh:
-        np.savez(fh, __meta__=np.frombuffer(meta_bytes, dtype=np.uint8),
-                 __sha256__=np.frombuffer(digest.encode(), dtype=np.uint8), **arrays)
+        _write(obj, fh)
     return path
+
+
+def save_bytes(obj: Any) -> bytes:
+    """The bytes of the file :func:`save` would write for ``obj`` (nothing touches the disk).
+
+    Used to move models between processes in the nlid format instead of pickling their
+    internals; :func:`load_bytes` reverses it.
+
+    Args:
+        obj: a model or other registered object.
+
+    Returns:
+        The ``.nlid`` archive as bytes.
+
+    Raises:
+        TypeError: ``obj`` is not a registered nlid type.
+    """
+    buf = io.BytesIO()
+    _write(obj, buf)
+    return buf.getvalue()
+
+
+def _read(fh: BinaryIO, label: str, allow_functions: bool | Sequence[str]) -> Any:
+    """The object of the archive in the open binary file ``fh`` (``label`` names it in errors)."""
+    magic = fh.read(4)
+    fh.seek(0)
+    if magic != b"PK\x03\x04":
+        # Not a zip archive: another kind of file (a CSV, a MAT file, ...) or a corrupt start.
+        raise ValueError(f"{label} is not an nlid model file (an nlid file is a zip "
+                         "archive written by m.save(path) or 'nlid fit'; this one starts with "
+                         f"{magic!r})")
+    try:
+        with np.load(fh, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as err:  # noqa: BLE001 - any failure to read the archive means corruption
+        # (zipfile raises BadZipFile, RuntimeError "encrypted", NotImplementedError
+        # "compression method", zlib.error, KeyError, ... on damaged archives.)
+        raise ValueError(f"{label} is not a readable nlid file (truncated or corrupt: "
+                         f"{type(err).__name__}: {err})") from None
+    if "__meta__" not in arrays or "__sha256__" not in arrays:
+        raise ValueError(f"{label} is not an nlid file (no metadata)")
+    meta_bytes = arrays.pop("__meta__").tobytes()
+    stored = arrays.pop("__sha256__").tobytes().decode("ascii", errors="replace")
+    if _digest(meta_bytes, arrays) != stored:
+        raise ValueError(f"{label} failed its integrity check (the file was modified)")
+    try:
+        header = json.loads(meta_bytes.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{label} has unreadable metadata: {err}") from None
+    if header.get("format") != "nlid":
+        raise ValueError(f"{label} is not an nlid file")
+    if int(header.get("version", -1)) > FORMAT_VERSION:
+        raise ValueError(f"{label} has format version {header.get('version')}; this nlid "
+                         f"reads up to version {FORMAT_VERSION}: upgrade nlid")
+    kind = header.get("kind")
+    if kind not in _REGISTRY:
+        raise ValueError(f"{label} holds an object of unknown kind {kind!r}")
+
+    def resolver(ref: str) -> Callable[..., Any]:
+        return resolve_function(ref, allow_functions)
+
+    return _REGISTRY[kind]._from_state(header["meta"], arrays, resolver)
 
 
 def load(path: str | Path, *, allow_functions: bool | Sequence[str] = False) -> Any:
@@ -303,43 +371,29 @@ def load(path: str | Path, *, allow_functions: bool | Sequence[str] = False) -> 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"'path': no such file {str(path)!r}")
+    # Open the file ourselves so that it is closed even when np.load fails half-way.
     with open(path, "rb") as fh:
-        magic = fh.read(4)
-    if magic != b"PK\x03\x04":
-        # Not a zip archive: another kind of file (a CSV, a MAT file, ...) or a corrupt start.
-        raise ValueError(f"{str(path)!r} is not an nlid model file (an nlid file is a zip "
-                         "archive written by m.save(path) or 'nlid fit'; this one starts with "
-                         f"{magic!r})")
-    try:
-        # Open the file ourselves so that it is closed even when np.load fails half-way.
-        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as err:  # noqa: BLE001 - any failure to read the archive means corruption
-        # (zipfile raises BadZipFile, RuntimeError "encrypted", NotImplementedError
-        # "compression method", zlib.error, KeyError, ... on damaged archives.)
-        raise ValueError(f"{str(path)!r} is not a readable nlid file (truncated or corrupt: "
-                         f"{type(err).__name__}: {err})") from None
-    if "__meta__" not in arrays or "__sha256__" not in arrays:
-        raise ValueError(f"{str(path)!r} is not an nlid file (no metadata)")
-    meta_bytes = arrays.pop("__meta__").tobytes()
-    stored = arrays.pop("__sha256__").tobytes().decode("ascii", errors="replace")
-    if _digest(meta_bytes, arrays) != stored:
-        raise ValueError(f"{str(path)!r} failed its integrity check (the file was modified)")
-    try:
-        header = json.loads(meta_bytes.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{str(path)!r} has unreadable metadata: {err}") from None
-    if header.get("format") != "nlid":
-        raise ValueError(f"{str(path)!r} is not an nlid file")
-    if int(header.get("version", -1)) > FORMAT_VERSION:
-        raise ValueError(f"{str(path)!r} has format version {header.get('version')}; this nlid "
-                         f"reads up to version {FORMAT_VERSION}: upgrade nlid")
-    kind = header.get("kind")
-    if kind not in _REGISTRY:
-        raise ValueError(f"{str(path)!r} holds an object of unknown kind {kind!r}")
+        return _read(fh, repr(str(path)), allow_functions)
 
-    def resolver(ref: str) -> Callable[..., Any]:
-        return resolve_function(ref, allow_functions)
 
-    return _REGISTRY[kind]._from_state(header["meta"], arrays, resolver)
+def load_bytes(data: bytes, *, allow_functions: bool | Sequence[str] = False) -> Any:
+    """Load an object from the bytes of an nlid file (as written by :func:`save_bytes`).
+
+    The same checks as :func:`load` (integrity digest, no pickle, the function allow-list).
+
+    Args:
+        data: the archive's bytes.
+        allow_functions: as for :func:`load`.
+
+    Returns:
+        The model (or other saved object).
+
+    Raises:
+        TypeError: ``data`` is not bytes.
+        ValueError: the bytes are not an nlid file, are truncated or were modified.
+        PermissionError: the file names a function that is not allowed.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise TypeError(f"'data' must be the bytes of an nlid file; got {type(data).__name__}")
+    return _read(io.BytesIO(bytes(data)), "the nlid bytes", allow_functions)
 
