@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -245,6 +246,18 @@ def test_user_client_runs_the_same_code_and_a_closed_client_is_refused(cluster):
     with pytest.raises(ValueError, match="'client' is not connected \\(its status is "
                        "'closed'\\)"):
         nlid.sweep(fit_oe, grid, data=DATA, client=client)
+
+
+def test_a_fit_that_cannot_be_sent_is_refused_at_submit(cluster):
+    lock = threading.Lock()
+
+    def fit(na):
+        with lock:
+            return fit_without_data(na)
+
+    with distributed.Client(cluster) as client:
+        with pytest.raises(TypeError, match="'fit' cannot be sent to the Dask workers"):
+            nlid.sweep(fit, {"na": [1]}, client=client, progress=False)
 
 
 # --------------------------------------------------------------------------- command line

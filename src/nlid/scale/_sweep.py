@@ -119,8 +119,8 @@ def _local_cluster(local_cluster: Any, n_workers: int) -> Any:
         return local_cluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                              dashboard_address=None, silence_logs=logging.ERROR, env=env)
     except RuntimeError as err:
-        raise RuntimeError(f"the Dask worker processes did not start ({err}); {_MAIN_GUARD}") \
-            from err
+        raise RuntimeError(f"the Dask worker processes did not start ({err}). A common cause: "
+                           f"{_MAIN_GUARD}") from err
 
 
 def _run_dask(client: Any, fit: Callable[..., Any], points: list[dict[str, Any]], data: Any,
@@ -137,7 +137,9 @@ def _run_dask(client: Any, fit: Callable[..., Any], points: list[dict[str, Any]]
     except Exception as err:  # noqa: BLE001 - e.g. a fit function that cannot be pickled
         client.cancel(shared)
         raise TypeError(f"'fit' cannot be sent to the Dask workers ({type(err).__name__}: "
-                        f"{err}); define it at module level, or use client='serial'") from None
+                        f"{err}); use a module-level function (or a functools.partial of one) "
+                        "that holds no locks, open files or other unpicklable state, or "
+                        "client='serial'") from None
     outcomes: list[dict[str, Any]] = []
     try:
         for fut in as_completed(futures):
