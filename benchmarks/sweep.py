@@ -16,7 +16,7 @@ record.
 
 Usage (from the project root)::
 
-    python benchmarks/sweep.py [--workers 1 2]
+    python benchmarks/sweep.py [--workers 1 2] [--points 8]
 """
 
 from __future__ import annotations
@@ -79,6 +79,8 @@ def same(a: nlid.SweepResult, b: nlid.SweepResult) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--points", type=int, default=None,
+                    help="only every k-th point, k chosen to keep about this many (a quick check)")
     args = ap.parse_args()
     folder = data_dir()
     if not folder.is_dir():
@@ -88,6 +90,8 @@ def main() -> None:
     n = int(0.75 * train.N)
     est, val = train[:n], train[n:]
     points = grid()
+    if args.points is not None:
+        points = points[:: max(1, len(points) // args.points)]
     runs: dict[int, nlid.SweepResult] = {}
     load: dict[int, float] = {}
     for w in args.workers:

@@ -65,12 +65,12 @@ def _ts_arg(text: str) -> float | str:
 
 
 _MODELS = ("arx", "oe", "narx", "hw")
+_FOCUS = ("prediction", "simulation")
 _SWEEP_HELP = ("Fit one model per point of a grid (a TOML or JSON file) as Dask tasks and print "
                "the table of fits. The grid file holds lists of values of the model options "
                "(orders, lags, units, focus, breakpoints, max_iter, model), swept as their "
                "Cartesian product, or 'points', a list of tables; options not in the grid take "
                "the values given here.")
-_FOCUS = ("prediction", "simulation")
 
 
 def _add_data_options(p: argparse.ArgumentParser) -> None:
