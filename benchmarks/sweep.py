@@ -9,7 +9,9 @@
 Every point is fitted on the first 75 % of the training record and scored by its simulation fit
 on the last 25 % (``validation=``, initial state estimated): the test record is never seen by the
 selection. The sweep runs once on a LocalCluster of 1 worker and once on 2 (cluster start
-included in the wall time); the two runs must agree point by point. The best point by validation
+included in the wall time); the two runs must agree point by point. Before each run a control
+(a pure-Python loop in 1 process, then in as many processes as workers) measures how much
+parallelism the machine has left, since other jobs take cores away. The best point by validation
 fit is scored on the test record as the benchmark prescribes (free run from the state estimated
 on the first 50 samples, RMSE after them), as fitted and re-estimated on the whole training
 record.
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -68,6 +71,25 @@ def test_rmse(m: Any, test: nlid.IOData) -> float:
     return _rmse(test.y[50:, 0], sim_from_opening(m, test, 50)[50:])
 
 
+_SPIN = "import time\nt = time.perf_counter()\ns = 0\nfor i in range(20_000_000):\n    s += i\n" \
+        "print(time.perf_counter() - t)"
+
+
+def control_speedup(n: int) -> float:
+    """The speed-up ``n`` processes get right now: a pure-Python loop in 1, then in n at once.
+
+    Other jobs on the machine take cores away; this control says how much parallelism was left
+    for the sweep, independently of nlid and Dask.
+    """
+    def spin(k: int) -> list[float]:
+        procs = [subprocess.Popen([sys.executable, "-c", _SPIN], stdout=subprocess.PIPE,
+                                  text=True) for _ in range(k)]
+        return [float(p.communicate()[0]) for p in procs]
+
+    one = spin(1)[0]
+    return n * one / max(spin(n))
+
+
 def same(a: nlid.SweepResult, b: nlid.SweepResult) -> bool:
     def eq(x: float, y: float) -> bool:
         return x == y or (math.isnan(x) and math.isnan(y))
@@ -94,8 +116,10 @@ def main() -> None:
         points = points[:: max(1, len(points) // args.points)]
     runs: dict[int, nlid.SweepResult] = {}
     load: dict[int, float] = {}
+    control: dict[int, float] = {}
     for w in args.workers:
         before = os.getloadavg()[0]
+        control[w] = control_speedup(w)
         runs[w] = nlid.sweep(fit_tanks, points, data=est, validation=val, n_workers=w)
         # Other processes on the machine slow the workers down: the load shows how much.
         load[w] = max(before, os.getloadavg()[0])
@@ -108,14 +132,16 @@ def main() -> None:
     refit = fit_tanks(train, **best.point)
     print(f"\ncascaded tanks, {len(points)}-point NLARX/NLHW sweep (fit on the first 75 % of the "
           "training record, chosen by simulation fit on the last 25 %)\n")
-    print(f"| workers | wall time | sum of fit times | speed-up | load average ({os.cpu_count()} "
-          "cores) |")
-    print("|---|---|---|---|---|")
+    print(f"| workers | wall time | sum of fit times | speed-up | control speed-up | load average "
+          f"({os.cpu_count()} cores) |")
+    print("|---|---|---|---|---|---|")
     base = runs[args.workers[0]].wall_s
     for w, r in runs.items():
         fits = sum(x.time_s for x in r if not math.isnan(x.time_s))
         print(f"| {w} | {r.wall_s:.1f} s | {fits:.1f} s | {base / r.wall_s:.2f}x | "
-              f"{load[w]:.1f} |")
+              f"{control[w]:.2f}x | {load[w]:.1f} |")
+    print("(control: what a pure-Python loop gained from as many processes just before the "
+          "run; other jobs on the machine lower it)")
     print(f"\nruns agree point by point: {agree}; failed points: {len(first.failed)}")
     print(f"best by validation fit: {label(best.point)}, validation fit "
           f"{best.validation_fit_percent:.2f} %")
