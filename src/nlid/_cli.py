@@ -73,6 +73,11 @@ def _add_data_options(p: argparse.ArgumentParser) -> None:
                    "'nlid filter', else the model's sample time)")
 
 
+def _add_quiet_option(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help=f"{what} (errors and warnings still show)")
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nlid",
@@ -97,6 +102,8 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--validation-fraction", type=float, default=0.3,
                       help="share of a single-record file kept for validation (default 0.3)")
     demo.add_argument("--key", type=int, default=5, help="random seed (default 5)")
+    _add_quiet_option(demo, "no progress bars and no step-by-step log: only the report's "
+                      "path is printed")
 
     fit = sub.add_parser("fit", help="identify a model from a data file and save it",
                          description="Identify a model from a CSV, MAT or NPZ file and save it "
@@ -121,6 +128,8 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="use only this experiment of a multi-experiment file")
     fit.add_argument("-o", "--output", required=True,
                      help="model file to write (.nlid); its folder must exist")
+    _add_quiet_option(fit, "no progress bars and no model display: only the saved file's "
+                      "path is printed")
 
     flt = sub.add_parser("filter", help="run a saved model as an online state estimator",
                          description="Run an EKF, UKF or particle filter built from a saved "
@@ -147,6 +156,7 @@ def _build_parser() -> argparse.ArgumentParser:
     flt.add_argument("-o", "--output", default="-", help="CSV output file (default: stdout)")
     flt.add_argument("--allow-functions", action="store_true",
                      help="allow the model file to import the user functions it names")
+    _add_quiet_option(flt, "no closing line with the fit or the speed")
     return parser
 
 
@@ -214,24 +224,28 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         raise SystemExit(f"nlid: the data hold {n_min} sample(s), too few to fit a model of "
                          f"orders {','.join(map(str, orders))}")
     t0 = time.perf_counter()
+    progress = not args.quiet
     if args.model == "arx":
         m = nlid.arx(d, orders)
     elif args.model == "oe":
-        m = nlid.oe(d, orders, max_iter=args.max_iter)
+        m = nlid.oe(d, orders, max_iter=args.max_iter, progress=progress)
     elif args.model == "hw":
         m = nlid.nlhw(d, orders, nlid.PiecewiseLinear(args.breakpoints),
-                      nlid.PiecewiseLinear(args.breakpoints), max_iter=args.max_iter)
+                      nlid.PiecewiseLinear(args.breakpoints), max_iter=args.max_iter,
+                      progress=progress)
     else:
         lags = range(1, args.lags + 1)
         reg = nlid.LinearRegressor(d.output_names + d.input_names, lags)
         m = nlid.nlarx(d, [reg], nlid.SigmoidNetwork(args.units), focus=args.focus,
-                       max_iter=args.max_iter)
-    print(m)
+                       max_iter=args.max_iter, progress=progress)
+    if not args.quiet:
+        print(m)
+        print()
     try:
         m.save(args.output)
     except OSError as err:
         raise SystemExit(f"nlid: cannot write {args.output!r}: {err}") from None
-    print(f"\nSaved to {args.output} ({time.perf_counter() - t0:.1f} s)")
+    print(f"Saved to {args.output} ({time.perf_counter() - t0:.1f} s)")
     return 0
 
 
@@ -347,7 +361,8 @@ def _cmd_filter(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             n = _stream(filt, ss, sys.stdin, out, args.correct_every, args.missing)
             rate = n / max(time.perf_counter() - t0, 1e-9)
-            print(f"nlid: {n} samples, {rate:.0f} samples/s", file=sys.stderr)
+            if not args.quiet:
+                print(f"nlid: {n} samples, {rate:.0f} samples/s", file=sys.stderr)
             return 0
         # The columns were chosen by --inputs/--outputs in the model's order: names may differ.
         res = nlid.run_filter(filt, d, correct_every=args.correct_every, check_names=False)
@@ -357,8 +372,9 @@ def _cmd_filter(args: argparse.Namespace) -> int:
             row = [f"{res.time[k]:.10g}"] + [f"{v:.10g}" for v in res.outputs[k]]
             out.write(",".join(row + [f"{v:.10g}" for v in res.states[k]]) + "\n")
         fit = np.round(res.fit_percent, 2).tolist() if res.fit_percent is not None else None
-        print(f"nlid: fit of the {args.correct_every}-step-ahead predicted outputs: {fit} %",
-              file=sys.stderr)
+        if not args.quiet:
+            print(f"nlid: fit of the {args.correct_every}-step-ahead predicted outputs: {fit} %",
+                  file=sys.stderr)
         return 0
     finally:
         if out is not sys.stdout:
@@ -411,6 +427,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise SystemExit(f"nlid: error: {err}") from None
 
 
+def _silent(_line: str) -> None:
+    """The demo's log under ``--quiet``."""
+
+
 def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.version:
         from . import __version__
@@ -424,8 +444,11 @@ def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         if args.data is not None:
             data = _read_data(args.data, _csv_list(args.inputs), _csv_list(args.outputs),
                               args.ts)
-        run_demo(out=args.out, quick=args.quick, models=_csv_list(args.models) or [],
-                 data=data, validation_fraction=args.validation_fraction, key=args.key)
+        path = run_demo(out=args.out, quick=args.quick, models=_csv_list(args.models) or [],
+                        data=data, validation_fraction=args.validation_fraction, key=args.key,
+                        log=_silent if args.quiet else print, progress=not args.quiet)
+        if args.quiet:
+            print(path)
         return 0
     if args.command == "fit":
         return _cmd_fit(args)

@@ -36,7 +36,8 @@ from typing import Any, Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+
+from ._progress import progress_bar
 
 __all__ = ["least_squares", "LSQResult"]
 
@@ -213,7 +214,7 @@ def least_squares(
     termination = "Maximum number of iterations reached."
     success = True
     it = 0
-    bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
+    bar = progress_bar(progress, total=max_iter, desc=desc)
     try:
         for it in range(1, max_iter + 1):
             Jr, Ja = jac(theta)
@@ -337,7 +338,7 @@ def _trf(resid, jac, theta, lo, hi, aug, max_iter, ftol, xtol, counts, t_start, 
     from scipy.optimize import least_squares as sp_lsq
 
     history: list[float] = []
-    bar = tqdm(desc=desc, disable=not progress, leave=False, dynamic_ncols=True)
+    bar = progress_bar(progress, desc=desc)
 
     def fun(th):
         r = resid(th)

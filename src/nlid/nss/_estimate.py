@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
 
+from ..core._progress import progress_bar
 from ..core._report import build_report
 from ..data._data import IOData
 from ..data._validation import check_positive
@@ -157,6 +157,18 @@ def nlssest(
         experiment, each simulated from its first measured state), ``noise_variance`` (from those
         output residuals), ``process_noise`` (covariance of simulated minus measured states on
         the training experiments) and ``training_history``.
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> from scipy.signal import lfilter
+        >>> u = np.random.default_rng(0).uniform(-2, 2, 150)
+        >>> x = lfilter([0, 1], [1, -0.5], np.tanh(u))  # one measured state
+        >>> m0 = nlid.NeuralStateSpace(1, 1, 1, 0.1, state_network=nlid.MLP([4]), key=0)
+        >>> m = nlid.nlssest(nlid.IOData(x, u, 0.1), m0, epochs=50, learning_rate=0.05,
+        ...                  progress=False)
+        >>> history = m.report.loss_history
+        >>> len(history), bool(history[-1] < history[0])
+        (50, True)
     """
     t_start = time.perf_counter()
     if not isinstance(model, NeuralStateSpace):
@@ -259,8 +271,7 @@ def nlssest(
     val_hist: list[float] = []
     best = (np.inf, params, 0)  # (validation loss, params, epoch)
     termination = f"Maximum number of epochs ({epochs}) reached."
-    bar = tqdm(total=epochs, desc="nlssest (adam)", disable=not progress, leave=False,
-               dynamic_ncols=True)
+    bar = progress_bar(progress, total=epochs, desc="nlssest (adam)")
     done = 0
     try:
         while done < epochs:
