@@ -330,7 +330,7 @@ def test_replace_with_records_copy() -> None:
 # --------------------------------------------------------------------------- display
 def test_repr_single_and_multi() -> None:
     d = _two_channel(40, name="bench", score_from=5)
-    r = repr(d)
+    r = str(d)
     assert r.splitlines()[0] == "Time domain data set with 40 samples."
     assert "Sample time: 0.5 seconds" in r
     assert "Name: bench" in r and "Scoring skips the first 5 samples" in r
@@ -340,10 +340,10 @@ def test_repr_single_and_multi() -> None:
     assert lines[out_i + 1].split() == ["p", "m"] and lines[out_i + 2].split() == ["q", "V"]
     assert any(s.split() == ["F", "N"] for s in lines)
     m = merge(d, _two_channel(10))
-    rm = repr(m)
+    rm = str(m)
     assert rm.splitlines()[0] == "Time domain data set containing 2 experiments."
     assert "Exp1" in rm and "40 samples" in rm and "10 samples" in rm
-    ts = repr(IOData(np.zeros(3)))
+    ts = str(IOData(np.zeros(3)))
     assert "Inputs" not in ts and "Name" not in ts
 
 

@@ -1,17 +1,23 @@
-"""Every ```python block of the user guides (docs/*.md) and README.md runs.
+"""Every ```python block of the user guides (docs/*.md) and README.md runs, and so do the
+examples in the docstrings of the main entry points.
 
 The blocks of one file are executed in order in one namespace (a guide builds on its earlier
 snippets), in a temporary working folder (snippets that write files write there). A block right
 after a ``<!-- skip-test -->`` line is not run (slow or illustrative blocks; used sparingly).
+The docstring examples are doctests: each one's printed results must match.
 """
 
 from __future__ import annotations
 
+import doctest
+import importlib
 import re
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import pytest
+
+import nlid
 
 ROOT = Path(__file__).resolve().parents[1]
 FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -71,3 +77,41 @@ def test_snippets_run(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatc
                                      f"{type(err).__name__}: {err}") from err
     finally:
         plt.close("all")
+
+
+# The entry points a new user meets first: each docstring carries a short example that runs.
+ENTRY_POINTS = ["nlarx", "nlhw", "oe", "arx", "nlssest", "nlgreyest", "compare", "estimator",
+                "run_filter", "IOData", "IOData.from_dataframe", "IOData.to_dataframe"]
+# Other docstrings with examples (helpers): kept true by the same runner.
+HELPERS = ["nlid.core._progress.shows_progress", "nlid.core._progress.progress_bar",
+           "nlid.data._data.short_names"]
+
+
+def _resolve(path: str) -> object:
+    if path.startswith("nlid."):
+        module, _, name = path.rpartition(".")
+        return getattr(importlib.import_module(module), name)
+    obj: object = nlid
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+@pytest.mark.parametrize("path", ENTRY_POINTS + HELPERS)
+def test_docstring_examples_run(path: str) -> None:
+    if "dataframe" in path:
+        pytest.importorskip("pandas")
+    obj = _resolve(path)
+    # A helper's example uses its module's names; an entry point's example imports nlid itself.
+    globs = dict(vars(importlib.import_module(obj.__module__))) if path in HELPERS else {}
+    tests = doctest.DocTestFinder(recurse=False).find(obj, path, globs=globs)
+    examples = [ex for t in tests for ex in t.examples]
+    assert examples, f"{path}: the docstring has no example (a '>>>' section)"
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    report: list[str] = []
+    try:
+        for t in tests:
+            runner.run(t, out=report.append)
+    finally:
+        plt.close("all")
+    assert runner.failures == 0, "".join(report)

@@ -309,7 +309,7 @@ def test_with_parameters_and_display():
     assert float(m2.parameter("a").value) == 5.0 and bool(m2.parameter("b").fixed)
     assert float(m.parameter("a").value) == A_
     assert m2.n_free == 1
-    text = repr(m2)
+    text = str(m2)
     assert "Continuous-time nonlinear grey-box model" in text and "1 free parameter" in text
     assert "first order" in text and "Not estimated" in text
     assert "a" in m2.parameter_table()

@@ -137,7 +137,7 @@ def _assert_same(m, m2, data, ss_kw) -> None:
     _assert_params_equal(m.parameters, m2.parameters)
     _assert_params_equal(m.initial_states, m2.initial_states)
     _assert_reports_equal(m.report, m2.report)
-    assert repr(m2) == repr(m) and m2.parameter_table() == m.parameter_table()
+    assert str(m2) == str(m) and m2.parameter_table() == m.parameter_table()
     s1, x1 = m.simulate(data, return_states=True)
     s2, x2 = m2.simulate(data, return_states=True)
     np.testing.assert_array_equal(s2.y, s1.y)
@@ -187,7 +187,7 @@ def test_nlid_models_load_without_allowing_functions(tmp_path):
               cascaded_tanks(solver="rk4", substeps=3),
               cascaded_tanks(input_hold="bl")):
         m2 = nlid.load(m.save(tmp_path / "m.nlid"))
-        assert m2.fn is m.fn and repr(m2) == repr(m)
+        assert m2.fn is m.fn and str(m2) == str(m)
         assert m2._core.input_hold == m._core.input_hold
         _assert_params_equal(m.parameters, m2.parameters)
         _assert_params_equal(m.initial_states, m2.initial_states)

@@ -39,7 +39,7 @@ def test_least_squares_and_covariance_closed_form(gain_data):
                                rtol=1e-6)
     assert m.report.method == "NLGREYEST" and m.report.focus == "simulation"
     assert m.report.parameter_names == ["theta"]
-    assert "Fit to estimation data" in repr(m)
+    assert "Fit to estimation data" in str(m)
 
 
 @pytest.mark.parametrize("nominal", ["zero", "model"])

@@ -44,7 +44,7 @@ def test_recovers_known_hammerstein_wiener_system(fitted):
     u = np.array([-1.8, -1.5, 1.5, 1.8])
     w = m.input_nonlinearity(u)
     assert abs(w[1] - w[0]) < 0.03 * abs(w[3] - w[0]) and abs(w[3] - w[2]) < 0.03 * abs(w[3])
-    text = repr(m)
+    text = str(m)
     assert "Hammerstein-Wiener model with 1 output and 1 input" in text
     assert "nb = 2, nf = 2, nk = 1" in text and "Piecewise linear with 10 break-points" in text
 
@@ -177,7 +177,7 @@ def test_initial_state_estimate_and_integrator():
     mi = nlid.nlhw(dp, (2, 2, 2), nlid.DeadZone(), nlid.UnitGain(), integrator=True,
                    estimate_process_noise=False, progress=False)
     np.testing.assert_allclose(mi.linear_model.F, np.convolve(F_TRUE, [1.0, -1.0]), atol=1e-4)
-    assert "with an integrator" in repr(mi)
+    assert "with an integrator" in str(mi)
 
 
 @pytest.mark.slow

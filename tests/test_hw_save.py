@@ -76,7 +76,7 @@ def _assert_same_model(m, m2, data) -> None:
         assert getattr(m2, k) == getattr(m, k), k
     np.testing.assert_array_equal(m2.noise_variance, m.noise_variance)
     _assert_reports_equal(m.report, m2.report)
-    assert repr(m2) == repr(m)
+    assert str(m2) == str(m)
     np.testing.assert_array_equal(m2.simulate(data).y, m.simulate(data).y)
     for k in (1, 3):
         np.testing.assert_array_equal(m2.predict(data, k).y, m.predict(data, k).y)
@@ -155,7 +155,7 @@ def test_every_nonlinearity_round_trips(name, tmp_path):
     m2 = nlid.load(m.save(tmp_path / "m.nlid"))
     u = np.sin(np.linspace(0.0, 12.0, 80))[:, None] * 1.5
     np.testing.assert_array_equal(m2.simulate(u).y, m.simulate(u).y)
-    assert repr(m2) == repr(m) and m2.report is None
+    assert str(m2) == str(m) and m2.report is None
 
 
 @pytest.mark.parametrize("fcn", ["sigmoid", "wavelet", "linear", "mlp"])

@@ -35,7 +35,7 @@ def test_arx_recovers_noise_free_system_exactly(siso):
     np.testing.assert_allclose(m.B, B_TRUE, atol=1e-10)
     assert m.nk == 1 and m.na == 2 and m.nb == 2 and m.structure == "ARX"
     assert m.report.fit_percent[0] > 99.999
-    assert "ARX" in repr(m)
+    assert "ARX" in str(m)
 
 
 def test_arx_miso_exact_and_consistent_with_noise():

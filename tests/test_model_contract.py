@@ -279,3 +279,18 @@ def test_old_keyword_names_still_work_with_a_warning() -> None:
     np.testing.assert_array_equal(ss.Q, 1e-3 * np.eye(model.nx))
     with pytest.raises(TypeError, match="unexpected keyword"):
         model.state_space(noise=1.0)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_repr_is_one_line_and_str_the_display(family: str) -> None:
+    m, _ = _fitted()[family]
+    r = repr(m)
+    assert "\n" not in r and r.startswith(f"{type(m).__name__}(") and r.endswith(")")
+    assert f"Ts={m.Ts:g}" in r and repr(m.output_names[0]) in r and f"name={m.name!r}" in r
+    s = str(m)
+    assert s.count("\n") > 3 and "Status:" in s and s == format(m) and s != r
+    if m.report is None:  # the grey box here is a predictor form made after the estimation
+        assert "fit=" not in r and "Not estimated" in s
+    else:
+        assert f"fit=[{np.atleast_1d(m.report.fit_percent)[0]:.1f}" in r
+        assert "Estimated using" in s

@@ -33,7 +33,7 @@ def test_structure_published_values_and_flags():
     assert m.solver == "dopri5" and m._core.rtol == 1e-3 and m._core.atol == 1e-6
     pm = nlid.models.robot_arm(predictor=True)
     assert pm.is_predictor and pm.parameter("K").shape == (5,) and pm.n_free == 12
-    assert "7 free parameter(s) (out of 13)" in repr(m)
+    assert "7 free parameter(s) (out of 13)" in str(m)
 
 
 def test_initial_speeds_from_data(data):

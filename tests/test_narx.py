@@ -177,7 +177,7 @@ def test_report_and_display(wavelet_model):
     assert rep.method == "NLARX" and rep.search == "lm" and rep.focus == "prediction"
     assert rep.n_params == m.n_params and rep.iterations >= 1 and rep.elapsed_s > 0
     assert np.isfinite(rep.mse) and np.isfinite(rep.fpe)
-    text = repr(m)
+    text = str(m)
     assert "Nonlinear ARX model with 1 output and 1 input" in text
     assert "Output function: Wavelet network with 2 units" in text
     assert "Fit to estimation data:" in text and "(prediction focus)" in text

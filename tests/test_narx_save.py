@@ -104,7 +104,7 @@ def _assert_same_model(m, m2, data) -> None:
               "estimation_start"):
         assert getattr(m2, k) == getattr(m, k), k
     assert [repr(r) for r in m2.regressors] == [repr(r) for r in m.regressors]
-    assert repr(m2.output_fcn) == repr(m.output_fcn) and repr(m2) == repr(m)
+    assert repr(m2.output_fcn) == repr(m.output_fcn) and str(m2) == str(m)
     np.testing.assert_array_equal(m2.noise_variance, m.noise_variance)
     _assert_reports_equal(m.report, m2.report)
     for k in m.normalization:
@@ -167,7 +167,7 @@ def test_unestimated_model_round_trip(tmp_path):
     m2 = nlid.load(m.save(tmp_path / "u.nlid"))
     assert m2.parameters is None and m2.report is None and m2.Ts == 0.25
     assert m2.output_fcn.dilation_step == 3.0 and m2.output_fcn.max_levels == 4
-    assert m2.state_names == m.state_names and repr(m2) == repr(m)
+    assert m2.state_names == m.state_names and str(m2) == str(m)
 
 
 def test_custom_regressor_function_needs_permission(models, val, tmp_path):

@@ -47,7 +47,7 @@ def test_seed_structure_counts(seed_model):
     assert (m.nx, m.nu, m.ny, m.Ts) == (14, 1, 15, 0.01)
     np.testing.assert_array_equal(m.parameters()["output_W0"], np.ones((1, 14)))  # "ones"
     np.testing.assert_array_equal(m.parameters()["state_b0"], np.zeros(14))
-    text = repr(m)
+    text = str(m)
     assert "Discrete-time Neural State-Space Model with 15 outputs, 14 states, and 1 inputs" in text
     assert "x(t+1) = x(t) + f(x(t),u(t))" in text and "Not estimated" in text
 
@@ -70,7 +70,7 @@ def test_non_residual_form():
     x, u = np.array([0.2, -0.1]), np.array([0.7])
     ref = p["state_W1"] @ np.tanh(p["state_W0"] @ np.r_[x, u]) + p["state_b1"]
     np.testing.assert_allclose(m.transition()(x, u), ref, rtol=1e-13)
-    assert "x(t+1) = f(x(t),u(t))" in repr(m)
+    assert "x(t+1) = f(x(t),u(t))" in str(m)
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +194,7 @@ def test_process_noise_and_state_space(seed_model):
 def test_continuous_needs_sample_time():
     m = nlid.NeuralStateSpace(2, 1, 3, 0.0, state_network=nlid.MLP([3]),
                               output_network=nlid.MLP([2]), key=0)
-    assert m.continuous and "Continuous-time" in repr(m) and "dx/dt" in repr(m)
+    assert m.continuous and "Continuous-time" in str(m) and "dx/dt" in str(m)
     with pytest.raises(ValueError, match="Ts="):
         m.simulate(np.zeros((5, 1)))
     with pytest.raises(ValueError, match="Ts="):

@@ -73,7 +73,7 @@ def _assert_same(m, m2, data) -> None:
     np.testing.assert_array_equal(m2.noise_variance, m.noise_variance)
     np.testing.assert_array_equal(m2.process_noise, m.process_noise)
     _assert_reports_equal(m.report, m2.report)
-    assert repr(m2) == repr(m)
+    assert str(m2) == str(m)
     for k, v in m.parameters().items():
         np.testing.assert_array_equal(m2.parameters()[k], v, err_msg=k)
     Ts = 0.1 if m.continuous else None

@@ -130,7 +130,7 @@ def test_training_reduces_loss_and_sets_results(small):
                                                         state_network=nlid.MLP([5], "tanh"),
                                                         output_network=nlid.MLP([2], "sigmoid"),
                                                         key=1).parameters()["state_W0"])
-    assert "Estimated using NLSSEST" in repr(m)
+    assert "Estimated using NLSSEST" in str(m)
     # Fused epochs (15 per call, the last call padded) give the same result as 1 per call.
     m1 = nlid.nlssest(d, m0, epochs=40, learning_rate=0.02, window=15,
                       validate_last_experiment=True, progress=False, epochs_per_call=1)

@@ -69,7 +69,7 @@ def test_model_base_and_compare():
     assert "first order" in repr(res)
     # OE models: k-step prediction equals simulation
     np.testing.assert_array_equal(m.predict(data, horizon=5).y, m.simulate(data).y)
-    assert "Not estimated" in repr(m)
+    assert "Not estimated" in str(m)
 
 
 def test_model_base_bad_input():
@@ -117,3 +117,46 @@ def test_statespace_form_checks():
         nlid.StateSpaceForm(f, h, nx=2, Q=np.eye(2) * 0.01, R=1.0, S=[[1.0], [0.0]])
     ss = nlid.StateSpaceForm(f, h, nx=2, Q=np.diag([1.0, 0.0]), R=1.0, S=[[1.0], [0.0]])
     assert ss.S.shape == (2, 1)
+
+
+def test_summary_labels_the_multi_output_fpe_as_a_determinant():
+    rng = np.random.default_rng(1)
+    y = rng.normal(size=(200, 2))
+    e = rng.normal(size=(200, 2)) * np.array([0.1, 0.3])
+    rep = build_report([y], [y - e], n_params=4, method="TEST", search="lm", focus="simulation",
+                       iterations=1, n_fev=2, termination="done", elapsed_s=0.1)
+    text = format_summary(["Header"], rep)
+    assert f"FPE: {nlid.fpe(e, 4):.4g} (determinant of the 2x2 error covariance" in text
+    assert f"MSE: {np.sum(e**2) / 200:.4g} (summed over the 2 outputs)" in text
+    var = np.diag(e.T @ e / (200 - 2))
+    assert f"noise variance per output: [{var[0]:.4g} {var[1]:.4g}]" in text
+    single = build_report([y[:, :1]], [y[:, :1] - e[:, :1]], n_params=4, method="TEST",
+                          search="lm", focus="", iterations=1, n_fev=2, termination="done",
+                          elapsed_s=0.1)
+    assert "determinant" not in format_summary(["Header"], single)
+
+
+@pytest.mark.parametrize("ny, shape", [(1, (1, 1)), (4, (4, 1)), (6, (3, 2)), (15, (5, 3))])
+def test_compare_plot_of_many_outputs_is_a_grid(ny, shape):
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    d = nlid.IOData(rng.normal(size=(50, ny)), rng.normal(size=50), 0.1)
+    model_out = d.with_records(d.y * 0.9, d.u)
+    fits = {"m": np.full((1, ny), 90.0)}
+    fig = nlid.CompareResult(d, fits, {"m": model_out}, np.inf).plot()
+    try:
+        axes = fig.axes
+        assert len(axes) == ny
+        rows, cols = shape
+        spans = {ax.get_subplotspec().get_geometry()[:2] for ax in axes}
+        assert spans == {(rows, cols)}
+        width, height = fig.get_size_inches()
+        assert height <= 10.0 and (cols == 1 or width == 5.0 * cols)
+        # every column has the time label and tick labels on its lowest axis, and only there
+        labelled = [i for i, ax in enumerate(axes) if ax.get_xlabel() == "Time (seconds)"]
+        assert labelled == [max(i for i in range(ny) if i % cols == c) for c in range(cols)]
+        assert all(axes[i].xaxis.get_tick_params()["labelbottom"] for i in labelled)
+        assert [ax.get_ylabel() for ax in axes] == d.output_names
+    finally:
+        plt.close(fig)

@@ -98,12 +98,29 @@ class _ModelRun:
     output: int = 0  # which output channel the scopes show
 
 
+# Short labels of the summary columns for the console (the report's table spells them out).
+_CONSOLE_HEADER = (["model", "est. fit", "val. sim", "val. 10-step"]
+                   + [f"{k.upper()} 10-step" for k in FILTER_KINDS] + ["est. time"]
+                   + [f"{k.upper()} speed" for k in FILTER_KINDS])
+
+
+def _console_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """Aligned text lines: the header, a rule, then the rows (first column left-aligned)."""
+    widths = [max(len(c) for c in col) for col in zip(header, *rows, strict=True)]
+
+    def line(cells: Sequence[str]) -> str:
+        return " | ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                          for i, (c, w) in enumerate(zip(cells, widths, strict=True)))
+
+    return [line(header), "-+-".join("-" * w for w in widths), *(line(r) for r in rows)]
+
+
 def _pct(v: float) -> str:
     """A fit for the table; a simulation that diverged has no fit."""
     return f"{v:.2f}" if np.isfinite(v) else "diverges"
 
 
-def _narx(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
+def _narx(est: Any, val: Any, quick: bool, rep: _Report, progress: bool) -> _ModelRun:
     import nlid
 
     names = [est.output_names[0], est.input_names[0]]
@@ -111,25 +128,25 @@ def _narx(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
     P = nlid.PolynomialRegressor(names, range(1, 8, 2), order=3)
     t0 = time.perf_counter()
     m = nlid.nlarx(est, [L, P], nlid.WaveletNetwork(3), focus="simulation", search="gna",
-                   max_iter=5 if quick else 20, name="nlarx1")
+                   max_iter=5 if quick else 20, name="nlarx1", progress=progress)
     dt = time.perf_counter() - t0
     cmp10 = nlid.compare(val, m, horizon=10)
     cmp_sim = nlid.compare(val, m)
     rep.figure(cmp10.plot(), "narx_compare", "Nonlinear ARX: 10-step-ahead prediction of the "
                "validation data (compare(vData, nlarx1, 10))")
-    return _ModelRun("narx", "Nonlinear ARX (wavelet network)", m, repr(m),
+    return _ModelRun("narx", "Nonlinear ARX (wavelet network)", m, str(m),
                      float(m.report.fit_percent[0]), float(cmp_sim.fits["nlarx1"][0, 0]),
                      float(cmp10.fits["nlarx1"][0, 0]), dt, val, m.state_space())
 
 
-def _hw(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
+def _hw(est: Any, val: Any, quick: bool, rep: _Report, progress: bool) -> _ModelRun:
     import matplotlib.pyplot as plt
 
     import nlid
 
     t0 = time.perf_counter()
     m = nlid.nlhw(est, (7, 7, 1), nlid.PiecewiseLinear(10), nlid.PiecewiseLinear(10),
-                  max_iter=5 if quick else 20, name="nlhw1")
+                  max_iter=5 if quick else 20, name="nlhw1", progress=progress)
     dt = time.perf_counter() - t0
     cmp_sim = nlid.compare(val, m)
     rep.figure(cmp_sim.plot(), "hw_compare", "Hammerstein-Wiener: simulated response on the "
@@ -139,20 +156,24 @@ def _hw(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
     _, xs = m.simulate(val, return_states=True)
     x = xs[0]  # one state array per experiment
     fig, ax = plt.subplots(figsize=(9, 3.2))
-    ax.plot(val.time, x, lw=0.9)
+    ax.plot(val.time, x, lw=0.9, label=list(m.state_names))
     ax.set_xlabel("Time (seconds)")
     ax.set_ylabel("States (X)")
+    # One line per state of the linear block: name them (outside the axes: 14 entries).
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7,
+              ncol=1 + (m.nx - 1) // 10, frameon=False)
     ax.set_title("Hammerstein-Wiener: linear-block states on the validation input")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     rep.figure(fig, "hw_states", "States of the linear block driven by w = f(u) "
                "(zero initial conditions)")
     fit_sim = float(cmp_sim.fits["nlhw1"][0, 0])
-    return _ModelRun("hw", "Hammerstein-Wiener [7 7 1]", m, repr(m),
+    return _ModelRun("hw", "Hammerstein-Wiener [7 7 1]", m, str(m),
                      float(m.report.fit_percent[0]), fit_sim, fit_sim, dt, val, m.state_space())
 
 
-def _nss(est: Any, val: Any, quick: bool, rep: _Report, key: int) -> _ModelRun:
+def _nss(est: Any, val: Any, quick: bool, rep: _Report, key: int,
+         progress: bool) -> _ModelRun:
     import matplotlib.pyplot as plt
 
     import nlid
@@ -180,7 +201,8 @@ def _nss(est: Any, val: Any, quick: bool, rep: _Report, key: int) -> _ModelRun:
     t0 = time.perf_counter()
     # The example's 1,500 epochs take seconds here, so the quick run keeps them.
     m = nlid.nlssest(data, model, epochs=1500, learning_rate=0.02,
-                     batch_size=n_seg, validate_last_experiment=True, key=key)
+                     batch_size=n_seg, validate_last_experiment=True, key=key,
+                     progress=progress)
     dt = time.perf_counter() - t0
     m.name = "nss"
     cmp_e = nlid.compare(XY, m)
@@ -200,7 +222,7 @@ def _nss(est: Any, val: Any, quick: bool, rep: _Report, key: int) -> _ModelRun:
     rep.figure(fig, "nss_compare", "Neural state space: simulated 15th output (the measured "
                "speed) on the normalised validation data")
     ss = m.state_space(data=XY)
-    run = _ModelRun("nss", "Neural state space (14 lagged states)", m, repr(m),
+    run = _ModelRun("nss", "Neural state space (14 lagged states)", m, str(m),
                     float(fits_e[out]), float(cmp_v.fits["nss"][0, out]),
                     float(cmp_v.fits["nss"][0, out]), dt, XYv, ss, output=out)
     run.summary += "\nFits of the 14 states on the estimation data: " + ", ".join(
@@ -208,17 +230,17 @@ def _nss(est: Any, val: Any, quick: bool, rep: _Report, key: int) -> _ModelRun:
     return run
 
 
-def _greybox(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
+def _greybox(est: Any, val: Any, quick: bool, rep: _Report, progress: bool) -> _ModelRun:
     import nlid
 
     iters = 5 if quick else 20
     t0 = time.perf_counter()
     gb = nlid.models.robot_arm(est)
-    nlgr = nlid.nlgreyest(est, gb, search="lm", max_iter=iters, progress=True)
+    nlgr = nlid.nlgreyest(est, gb, search="lm", max_iter=iters, progress=progress)
     nlgr.name = "Original model (no process noise)"
     pm = nlid.predictor_form(nlgr)
     pm = nlid.nlgreyest(est, pm, search="lm", max_iter=iters, regularization=(0.1, "model"),
-                        estimate_covariance=False)
+                        estimate_covariance=False, progress=progress)
     pm.name = "Predictor form"
     dt = time.perf_counter() - t0
     cmp_e = nlid.compare(est, nlgr, pm, horizon=1)
@@ -238,7 +260,7 @@ def _greybox(est: Any, val: Any, quick: bool, rep: _Report) -> _ModelRun:
     r = float(np.asarray(pm.noise_variance)[0, 0])
     ss = pm.state_space(method="euler", substeps=100, gain_sampling="euler",
                         x0=np.array([0.0, 0.0, y0, y0, y0]), P0=r * np.eye(5))
-    run = _ModelRun("greybox", "Grey box, predictor form", pm, repr(nlgr) + "\n\n" + repr(pm),
+    run = _ModelRun("greybox", "Grey box, predictor form", pm, str(nlgr) + "\n\n" + str(pm),
                     float(pm.report.fit_percent[0]), float(sim_v.fits[nlgr.name][0, 0]),
                     float(cmp_v.fits[pm.name][0, 0]), dt, val, ss)
     return run
@@ -295,6 +317,7 @@ def run_demo(
     validation_fraction: float = 0.3,
     key: int = 5,
     log: Callable[[str], None] = print,
+    progress: bool = True,
 ) -> Path:
     """Run the demo workflow and write the report.
 
@@ -309,6 +332,8 @@ def run_demo(
         validation_fraction: share of a single record kept for validation (its end).
         key: random seed of the network initialisation and the particle filter.
         log: where progress lines go.
+        progress: show the estimators' progress bars (on a terminal; see ``progress`` of
+            :func:`nlid.nlarx`).
 
     Returns:
         Path of the report's ``index.html``.
@@ -340,9 +365,9 @@ def run_demo(
             raise ValueError("the demo workflow needs one input and one output; select them with "
                              "--inputs/--outputs")
     est.name, val.name = "estimation data", "validation data"
-    log(repr(est))
+    log(str(est))
     log("")
-    log(repr(val))
+    log(str(val))
     rep.heading("Data")
     if data is None:
         # Say what the numbers below are: a simulation, not a measurement of the arm.
@@ -355,9 +380,10 @@ def run_demo(
     summary_at = len(rep.sections)
 
     runs: list[_ModelRun] = []
-    steps = {"narx": lambda: _narx(est, val, quick, rep), "hw": lambda: _hw(est, val, quick, rep),
-             "nss": lambda: _nss(est, val, quick, rep, key),
-             "greybox": lambda: _greybox(est, val, quick, rep)}
+    steps = {"narx": lambda: _narx(est, val, quick, rep, progress),
+             "hw": lambda: _hw(est, val, quick, rep, progress),
+             "nss": lambda: _nss(est, val, quick, rep, key, progress),
+             "greybox": lambda: _greybox(est, val, quick, rep, progress)}
     for k in MODEL_KEYS:
         if k not in models:
             continue
@@ -385,9 +411,9 @@ def run_demo(
     # The summary goes right after the data section, above the per-model details.
     rep.sections[summary_at:summary_at] = ["<h2>Summary</h2>", _table_html(header, rows),
                                            f"<pre>Total time: {elapsed:.1f} s</pre>"]
-    log("\nSummary")
-    for r in rows:
-        log("  " + " | ".join(r))
+    log("\nSummary (fits in %, estimation time in s, filter speed in samples/s)")
+    for line in _console_table(_CONSOLE_HEADER, rows):
+        log("  " + line)
     path = rep.write("nlid demo: online state estimation with identified nonlinear models")
     log(f"\nReport written to {path} (total time {elapsed:.1f} s)")
     return path

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..data._data import IOData
 from ..data._metrics import fit_percent
+from ..data._plotting import TIME_LABEL, channel_axes, label_style, lowest_axes
 from ._model_base import is_simulation_horizon
 
 __all__ = ["compare", "CompareResult"]
@@ -48,13 +49,10 @@ class CompareResult:
         Returns:
             The matplotlib Figure.
         """
-        import matplotlib.pyplot as plt
-
         d = self.data.experiment(experiment)
         ny = d.ny
-        if ax is None:
-            fig, axes = plt.subplots(ny, 1, figsize=(9, 2.8 * ny), sharex=True, squeeze=False)
-            axes = axes[:, 0]
+        if ax is None:  # one column for a few outputs, a grid for many
+            fig, axes = channel_axes(ny, height=2.8, width=9.0)
         else:
             axes = np.atleast_1d(ax)
             fig = axes[0].figure
@@ -67,10 +65,11 @@ class CompareResult:
                 a.plot(t, o.y[:, j], lw=1.0,
                        label=f"{name}: {self.fits[name][experiment, j]:.2f}%")
             unit = f" ({d.output_units[j]})" if d.output_units[j] else ""
-            a.set_ylabel(d.output_names[j] + unit)
+            a.set_ylabel(d.output_names[j] + unit, **label_style(ny))
             a.legend(loc="best", fontsize=8)
             a.grid(alpha=0.3)
-        axes[-1].set_xlabel("Time (s)")
+        for a in lowest_axes(list(axes)) if ax is None else axes[-1:]:
+            a.set_xlabel(TIME_LABEL)
         kind = ("Simulated response" if np.isinf(self.horizon)
                 else f"{int(self.horizon)}-step-ahead predicted response")
         axes[0].set_title(f"{kind} comparison")

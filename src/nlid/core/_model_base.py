@@ -9,7 +9,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from ..data._data import IOData
+from ..data._data import IOData, short_names
 from ..data._validation import as_float_array, check_finite
 from ._report import EstimationReport, format_summary, report_from_state, report_to_state
 from ._statespace import ModelSource, StateSpaceForm
@@ -141,10 +141,27 @@ class IdentifiedModel(abc.ABC):
 
     @abc.abstractmethod
     def _summary_header(self) -> list[str]:
-        """Structure lines of the display (first lines of ``repr``)."""
+        """Structure lines of the display (the first lines of ``str(model)``)."""
+
+    def _repr_structure(self) -> list[str]:
+        """``key=value`` items of the structure for the one-line ``repr`` (sizes by default)."""
+        return [f"nx={self.nx}"]
+
+    def __str__(self) -> str:
+        """The full display (what ``print(model)`` shows): structure, then the estimation."""
+        return format_summary(self._summary_header(), self.report)
 
     def __repr__(self) -> str:
-        return format_summary(self._summary_header(), self.report)
+        """One line: class, structure, sample time, channel names, name and estimation fit."""
+        items = [*self._repr_structure(), f"Ts={self.Ts:g}",
+                 f"inputs={short_names(self.input_names)}",
+                 f"outputs={short_names(self.output_names)}"]
+        if self.name:
+            items.append(f"name={self.name!r}")
+        if self.report is not None:
+            fit = ", ".join(f"{v:.1f}" for v in np.atleast_1d(self.report.fit_percent))
+            items.append(f"fit=[{fit}]%")
+        return f"{type(self).__name__}({', '.join(items)})"
 
     def save(self, path: Any) -> Any:
         """Write the model to ``path`` in the nlid format (JSON metadata + arrays, no pickle).

@@ -150,7 +150,18 @@ def format_summary(header_lines: Sequence[str], report: EstimationReport | None)
     lines.append(f"Estimated using {report.method} (search: {report.search}){on}.")
     focus = f" ({report.focus} focus)" if report.focus else ""
     lines.append(f"Fit to estimation data: {_fmt_vec(report.fit_percent, '.2f')}%{focus}")
-    lines.append(f"FPE: {report.fpe:.4g}, MSE: {report.mse:.4g}")
+    ny = np.atleast_1d(report.fit_percent).size
+    if ny == 1:
+        lines.append(f"FPE: {report.fpe:.4g}, MSE: {report.mse:.4g}")
+    else:
+        # Several outputs: the FPE is the determinant form and the MSE sums the outputs, so
+        # neither compares with a single output's number; say so, and show each output's MSE.
+        per = np.diag(report.noise_variance) if np.ndim(report.noise_variance) == 2 else []
+        lines.append(f"FPE: {report.fpe:.4g} (determinant of the {ny}x{ny} error covariance, "
+                     "det(EᵀE/N)·(1+d/N)/(1−d/N))")
+        lines.append(f"MSE: {report.mse:.4g} (summed over the {ny} outputs)"
+                     + (f"; noise variance per output: {_fmt_vec(per, '.4g')}"
+                        if len(per) == ny else ""))
     lines.append(f"Elapsed time: {report.elapsed_s:.2f} s")
     return "\n".join(lines)
 

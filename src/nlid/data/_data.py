@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from . import _dataio, _plotting, _resample
+from . import _dataio, _pandas, _plotting, _resample
 from ._validation import as_float_array, check_names, check_positive, nonfinite_positions
 
 __all__ = ["IOData", "merge", "Normalizer"]
@@ -103,6 +103,24 @@ class IOData:
         y, u: arrays, or lists of arrays for multi-experiment data.
         Ts, N, ny, nu, time, output_names, input_names, output_units, input_units, name,
         experiment_names, n_experiments, score_from.
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> d = nlid.IOData(np.arange(5.0), np.ones(5), Ts=0.5, output_names="speed",
+        ...                 input_names="torque", output_units="rad/s")
+        >>> d
+        IOData(N=5, Ts=0.5, outputs=['speed'], inputs=['torque'])
+        >>> d.time.tolist()
+        [0.0, 0.5, 1.0, 1.5, 2.0]
+        >>> print(d)
+        Time domain data set with 5 samples.
+        Sample time: 0.5 seconds
+        <BLANKLINE>
+        Outputs             Unit (if specified)
+           speed            rad/s
+        <BLANKLINE>
+        Inputs              Unit (if specified)
+           torque
     """
 
     __slots__ = ("_y", "_u", "_Ts", "_tstart", "output_names", "input_names", "output_units",
@@ -473,12 +491,28 @@ class IOData:
     def from_npz(cls, *args: Any, **kwargs: Any) -> IOData:
         return cls(**_dataio.read_npz(*args, **kwargs))
 
+    @classmethod
+    @functools.wraps(_pandas.read_dataframe)
+    def from_dataframe(cls, *args: Any, **kwargs: Any) -> IOData:
+        return cls(**_pandas.read_dataframe(*args, **kwargs))
+
+    to_dataframe = _pandas.write_dataframe
     to_csv = _dataio.write_csv
     to_mat = _dataio.write_mat
     to_npz = _dataio.write_npz
     plot = _plotting.plot_data
 
     def __repr__(self) -> str:
+        """One line: samples, sample time, channel names and name (``str`` gives the table)."""
+        n = self.N if self.n_experiments == 1 else list(self.N)
+        items = [f"N={n}", f"Ts={self.Ts:g}", f"outputs={short_names(self.output_names)}",
+                 f"inputs={short_names(self.input_names)}"]
+        if self.name:
+            items.append(f"name={self.name!r}")
+        return f"IOData({', '.join(items)})"
+
+    def __str__(self) -> str:
+        """The display of ``print(data)``: experiments, sample time, channels with units."""
         ne = self.n_experiments
         lines = []
         if ne == 1:
@@ -538,6 +572,19 @@ class IOData:
         )
 
     __hash__ = None  # type: ignore[assignment]
+
+
+def short_names(names: Sequence[str], keep: int = 4) -> str:
+    """Channel names for a one-line repr: the first and the last ones when there are many.
+
+    Example:
+        >>> short_names(["a", "b"]), short_names([f"x{i}" for i in range(1, 16)])
+        ("['a', 'b']", "['x1', 'x2', 'x3', ..., 'x15'] (15)")
+    """
+    if len(names) <= keep:
+        return repr(list(names))
+    shown = [repr(n) for n in names[: keep - 1]] + ["...", repr(names[-1])]
+    return f"[{', '.join(shown)}] ({len(names)})"
 
 
 def _units(units: Sequence[str] | str | None, n: int, arg: str) -> list[str]:

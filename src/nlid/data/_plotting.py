@@ -17,7 +17,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from ._data import IOData
 
-__all__ = ["plot_data", "column_axes", "channel_label", "TIME_LABEL", "dataset_labels"]
+__all__ = ["plot_data", "channel_axes", "lowest_axes", "label_style", "channel_label",
+           "TIME_LABEL", "dataset_labels"]
 
 TIME_LABEL = "Time (seconds)"
 
@@ -32,30 +33,65 @@ def dataset_labels(names: Sequence[str]) -> list[str]:
     return [n if n else f"data {k + 1}" for k, n in enumerate(names)]
 
 
-def column_axes(
-    n: int, *, fig: Figure | None = None, sharex: bool = True, height: float = 2.0
+def _grid_shape(n: int) -> tuple[int, int]:
+    """(rows, columns) of the axes of ``n`` channels: one column up to 4, then 2 up to 8, then 3."""
+    ncols = 1 if n <= 4 else 2 if n <= 8 else 3
+    return -(-n // ncols), ncols
+
+
+def channel_axes(
+    n: int, *, fig: Figure | None = None, sharex: bool = True, height: float = 2.0,
+    width: float = 8.0,
 ) -> tuple[Figure, list[Axes]]:
-    """A figure with ``n`` axes stacked in one column.
+    """A figure with one axis per channel: one column for up to four, else a grid.
+
+    Many channels stacked in one column make a figure taller than any screen (a neural
+    state-space model on lagged states has 15 outputs), so from five on the axes fill two columns
+    (up to eight) or three, row by row, and the figure's height is capped at 10 inches. Every
+    column keeps the time tick labels on its lowest axis.
 
     Args:
         n: number of axes (at least 1).
         fig: draw into this figure (cleared first); default a new pyplot figure.
         sharex: share the x axis between the axes.
-        height: height per axis in inches (for a new figure).
+        height: height per row in inches (for a new figure).
+        width: width of a one-column figure in inches (a grid is 5 inches per column).
 
     Returns:
-        ``(figure, axes)`` with ``axes`` a list of length ``n``.
+        ``(figure, axes)`` with ``axes`` a list of length ``n``, in reading order.
+
+    Raises:
+        ValueError: ``n`` is below 1.
     """
     import matplotlib.pyplot as plt
 
     if n < 1:
         raise ValueError(f"'n' must be at least 1; got {n}")
+    nrows, ncols = _grid_shape(n)
     if fig is None:
-        fig = plt.figure(figsize=(8.0, max(2.5, height * n)))
+        fig = plt.figure(figsize=(width if ncols == 1 else 5.0 * ncols,
+                                  min(10.0, max(2.5, height * nrows))))
     else:
         fig.clear()
-    axes = fig.subplots(n, 1, sharex=sharex, squeeze=False)[:, 0]
-    return fig, list(axes)
+    grid = fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)
+    axes = list(grid.ravel()[:n])
+    for ax in grid.ravel()[n:]:  # the empty end of the last row
+        fig.delaxes(ax)
+    for ax in lowest_axes(axes):  # above a removed axis, the ticks were hidden by sharex
+        ax.xaxis.set_tick_params(labelbottom=True)
+    return fig, axes
+
+
+def label_style(n: int) -> dict[str, Any]:
+    """Axis-label keywords for a layout of ``n`` channels: smaller type in a grid."""
+    return {} if _grid_shape(n)[1] == 1 else {"fontsize": "small"}
+
+
+def lowest_axes(axes: Sequence[Axes]) -> list[Axes]:
+    """The lowest axis of each column of a :func:`channel_axes` layout (for the time label)."""
+    n = len(axes)
+    ncols = _grid_shape(n)[1]
+    return [axes[max(i for i in range(n) if i % ncols == c)] for c in range(ncols)]
 
 
 def plot_data(
@@ -96,7 +132,7 @@ def plot_data(
                 if nm not in seen:
                     seen.add(nm)
                     channels.append((kind, nm, un))
-    fig, axes = column_axes(len(channels), fig=fig)
+    fig, axes = channel_axes(len(channels), fig=fig)
     labels = dataset_labels([d.name for d in sets])
     for d, label in zip(sets, labels, strict=True):
         exps = range(d.n_experiments) if experiments is None else experiments
@@ -116,9 +152,10 @@ def plot_data(
                 (line,) = ax.plot(t, rec[:, names.index(nm)], label=lab, color=color, lw=1.0)
                 color = line.get_color()  # one colour per data set and experiment
     for ax, (_, nm, un) in zip(axes, channels, strict=True):
-        ax.set_ylabel(channel_label(nm, un))
+        ax.set_ylabel(channel_label(nm, un), **label_style(len(channels)))
         ax.grid(True, alpha=0.3)
-    axes[-1].set_xlabel(TIME_LABEL)
+    for ax in lowest_axes(axes):
+        ax.set_xlabel(TIME_LABEL)
     # One legend entry per data set (and experiment), even if it lacks the first channel.
     handles: dict[str, Any] = {}
     for ax in axes:

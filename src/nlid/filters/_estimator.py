@@ -41,6 +41,18 @@ def estimator(
         The filter, initialised at ``x0`` with covariance ``P0``. Its attribute ``form`` holds
         the state-space form it was built from: :func:`nlid.run_filter` checks IOData against
         the form's sample time and channel names.
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> from scipy.signal import lfilter
+        >>> u = np.random.default_rng(2).normal(size=100)
+        >>> y = lfilter([0, 0.5], [1, -0.7], u)
+        >>> ekf = nlid.estimator(nlid.arx(nlid.IOData(y, u, 0.1), (1, 1, 1)).state_space(), "ekf")
+        >>> for k in range(50):  # online: correct with y(k), then predict x(k+1)
+        ...     _ = ekf.correct([y[k]], [u[k]])
+        ...     _ = ekf.predict([u[k]])
+        >>> ekf.state.shape
+        (1,)
     """
     if isinstance(model, StateSpaceForm):
         ss = model

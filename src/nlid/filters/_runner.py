@@ -430,6 +430,17 @@ def run_filter(
         NotPositiveDefiniteError: an innovation covariance was not positive definite (the
             message names the first such sample).
         FilterDivergedError: the estimate became NaN/inf (names the first sample).
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> from scipy.signal import lfilter
+        >>> rng = np.random.default_rng(0)
+        >>> u = rng.normal(size=200)
+        >>> d = nlid.IOData(lfilter([0, 0.5], [1, -0.7], u) + 0.01 * rng.normal(size=200), u, 0.1)
+        >>> res = nlid.run_filter(nlid.estimator(nlid.arx(d, (1, 1, 1)).state_space()), d,
+        ...                       correct_every=5)  # EKF: 1- to 5-step-ahead predictions
+        >>> res.states.shape, bool(res.fit_percent[0] > 95)
+        ((200, 1), True)
     """
     check_data_against_form(filt, data, check_ts=check_ts, check_names=check_names)
     recs = prepare_data(data, getattr(filt, "nu", None))

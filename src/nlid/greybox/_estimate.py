@@ -100,6 +100,19 @@ def nlgreyest(
     Raises:
         ValueError: bad arguments, data that do not match the model, or a model that cannot be
             simulated at the initial parameters (with the time where the solver failed).
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> def first_order(t, x, u, p, args):  # dx/dt = -a x + b u, y = x
+        ...     return [-p["a"] * x[0] + p["b"] * u[0]], [x[0]]
+        >>> start = nlid.GreyBox(first_order, 1, 1, 1,
+        ...                      [nlid.Parameter("a", 1.0), nlid.Parameter("b", 0.5)],
+        ...                      solver="rk4")
+        >>> u = np.sign(np.sin(0.05 * np.arange(200)))
+        >>> y = start.with_parameters(a=2.0, b=1.0).simulate(u, Ts=0.1).y
+        >>> m = nlid.nlgreyest(nlid.IOData(y, u, 0.1), start, max_iter=10, progress=False)
+        >>> {k: round(float(v), 3) for k, v in m.parameter_values.items()}
+        {'a': 2.0, 'b': 1.0}
     """
     t_start = time.perf_counter()
     if not isinstance(model, GreyBox):

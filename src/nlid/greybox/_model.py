@@ -805,6 +805,11 @@ class GreyBox(IdentifiedModel):
                               Ts=Ts, weights=weights, check=check)
 
     # ------------------------------------------------------------------ display
+    def _repr_structure(self) -> list[str]:
+        items = [f"fn={getattr(self._core.fn, '__name__', 'fn')!r}", f"nx={self.nx}",
+                 f"free_parameters={self.n_free}/{sum(p.size for p in self.parameters)}"]
+        return items + (["predictor_form=True"] if self.is_predictor else [])
+
     def _summary_header(self) -> list[str]:
         kind = "Continuous-time" if self.Ts == 0 else f"Discrete-time (Ts = {self.Ts:g} s)"
         fname = getattr(self._core.fn, "__name__", "fn")

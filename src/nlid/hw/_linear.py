@@ -557,6 +557,15 @@ def measurement_jacobian(x, u):
             check_export(out, ss)
         return out
 
+    def _repr_structure(self) -> list[str]:
+        def orders(v: Any) -> str:
+            return str(np.asarray(v).tolist())
+
+        lead = [f"na={self.na}"] if self.structure == "ARX" else []
+        tail = [f"nf={orders(self.nf)}"] if self.structure == "OE" else []
+        return [f"structure={self.structure!r}", *lead, f"nb={orders(self.nb)}", *tail,
+                f"nk={orders(self.nk)}"]
+
     def _summary_header(self) -> list[str]:
         kind = {"ARX": "Discrete-time ARX model: A(z)y(t) = B(z)u(t) + e(t)",
                 "OE": "Discrete-time OE model: y(t) = [B(z)/F(z)]u(t) + e(t)",
@@ -626,6 +635,16 @@ def arx(data: IOData, orders: Sequence[Any], *, name: str = "") -> PolynomialMod
 
     Returns:
         :class:`PolynomialModel` with ``report`` (prediction focus).
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> u = np.random.default_rng(0).normal(size=200)
+        >>> y = np.zeros(200)
+        >>> for k in range(1, 200):
+        ...     y[k] = 0.7 * y[k - 1] + 0.5 * u[k - 1]
+        >>> m = nlid.arx(nlid.IOData(y, u, Ts=0.1), (1, 1, 1))
+        >>> np.round(m.A, 3).tolist(), np.round(m.B, 3).tolist()
+        ([1.0, -0.7], [0.0, 0.5])
     """
     t0 = time.perf_counter()
     data = _check_io(data)
@@ -765,6 +784,15 @@ def oe(data: IOData, orders: Sequence[Any], *, integrator: bool = False, search:
         TypeError: non-IOData ``data``, non-integer orders, a non-bool ``integrator`` or an
             ``init`` that is not a PolynomialModel with the data's inputs.
         ValueError: invalid orders, too few samples or an unknown ``initial_state``.
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> from scipy.signal import lfilter
+        >>> u = np.sign(np.random.default_rng(1).normal(size=150))  # a random binary input
+        >>> y = lfilter([0, 0.4], [1, -0.6], u)  # y = 0.4 q^-1 / (1 - 0.6 q^-1) u, no noise
+        >>> m = nlid.oe(nlid.IOData(y, u, Ts=0.1), (1, 1, 1))
+        >>> np.round(m.B, 3).tolist(), np.round(m.F, 3).tolist()
+        ([0.0, 0.4], [1.0, -0.6])
     """
     t0 = time.perf_counter()
     data = _check_io(data)

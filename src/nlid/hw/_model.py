@@ -444,6 +444,13 @@ def measurement_jacobian(x, u):
                      else self.state_space(Q=np.zeros((self.nx, self.nx))))
         return out
 
+    def _repr_structure(self) -> list[str]:
+        lm = self.linear_model
+        nf = lm.nf - (1 if getattr(self, "_integrator", False) else 0)
+        return [f"orders=({lm.nb}, {nf}, {lm.nk})",
+                f"input_nonlinearity={type(self.input_nonlinearity).__name__}",
+                f"output_nonlinearity={type(self.output_nonlinearity).__name__}"]
+
     def _summary_header(self) -> list[str]:
         lm = self.linear_model
         return [
@@ -545,6 +552,16 @@ def nlhw(data: IOData, orders: Sequence[Any],
         ValueError: more than one input, invalid orders or options, an unknown break-point
             placement, or fewer samples than parameters.
         TypeError: a non-bool ``integrator`` or a nonlinearity of the wrong type.
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> from scipy.signal import lfilter
+        >>> u = np.random.default_rng(0).uniform(-2, 2, 150)
+        >>> y = lfilter([0, 1], [1, -0.5], np.tanh(u))  # tanh, then a first-order filter
+        >>> m = nlid.nlhw(nlid.IOData(y, u, 0.1), (1, 1, 1), nlid.PiecewiseLinear(3),
+        ...               nlid.UnitGain(), max_iter=3, progress=False)
+        >>> bool(m.report.fit_percent[0] > 75)
+        True
     """
     t0 = time.perf_counter()
     data = _check_io(data)

@@ -146,6 +146,20 @@ def nlarx(
     Returns:
         The estimated :class:`NonlinearARX`; ``m.report`` holds fit, MSE, FPE, iterations,
         termination reason and elapsed time.
+
+    Example:
+        >>> import numpy as np, nlid
+        >>> u = np.random.default_rng(0).uniform(-2, 2, 150)
+        >>> y = np.zeros(150)
+        >>> for k in range(1, 150):  # a nonlinear first-order system
+        ...     y[k] = 0.5 * y[k - 1] + np.tanh(u[k - 1])
+        >>> d = nlid.IOData(y, u, 0.1, output_names="y", input_names="u")
+        >>> m = nlid.nlarx(d, [nlid.LinearRegressor(["y", "u"], [1])], nlid.SigmoidNetwork(2),
+        ...                max_iter=3, progress=False)
+        >>> m.regressor_names
+        ['y(t-1)', 'u(t-1)']
+        >>> bool(m.report.fit_percent[0] > 75)
+        True
     """
     t_start = time.perf_counter()
     if not isinstance(data, IOData):

@@ -578,6 +578,9 @@ class NonlinearARX(IdentifiedModel):
         return out
 
     # ------------------------------------------------------------------ display
+    def _repr_structure(self) -> list[str]:
+        return [f"regressors={len(self.regressor_names)}", f"output_fcn={self.output_fcn!r}"]
+
     def _summary_header(self) -> list[str]:
         ny, nu = self.ny, self.nu
         lines = [f"Nonlinear ARX model with {ny} output{'s' if ny != 1 else ''} and {nu} "

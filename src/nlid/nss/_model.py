@@ -751,6 +751,14 @@ def measurement_jacobian(x, u):
         return out
 
     # ------------------------------------------------------------------ display
+    def _repr_structure(self) -> list[str]:
+        c = self.core
+        items = [f"continuous={c.continuous}", f"nx={self.nx}",
+                 f"state_network={list(c.state_net.layers)}"]
+        if c.output_net is not None:
+            items.append(f"output_network={list(c.output_net.layers)}")
+        return items
+
     def _summary_header(self) -> list[str]:
         c = self.core
         kind = "Continuous-time" if c.continuous else "Discrete-time"
