@@ -1,5 +1,6 @@
 """The command line: ``nlid demo`` end to end and the argument handling."""
 
+import io
 import subprocess
 import sys
 
@@ -26,6 +27,17 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     assert "estimation data" in printed and "validation data" in printed
     assert "Sample time: 0.005 seconds" in printed
     assert "EKF: 10-step fit" in printed and "total time" in printed
+    # the console summary: a header row and a rule above one aligned row per model
+    lines = printed.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.strip().startswith("model "))
+    cells = [c.strip() for c in lines[head].split("|")]
+    assert cells[:4] == ["model", "est. fit", "val. sim", "val. 10-step"] and len(cells) == 11
+    assert set(lines[head + 1].strip()) <= {"-", "+"}
+    rows = lines[head + 2:head + 6]
+    assert [r.split("|")[0].strip() for r in rows] == [
+        "Nonlinear ARX (wavelet network)", "Hammerstein-Wiener [7 7 1]",
+        "Neural state space (14 lagged states)", "Grey box, predictor form"]
+    assert {len(r) for r in rows} == {len(lines[head])}  # aligned columns
 
 
 def test_demo_bad_options(tmp_path):
@@ -55,14 +67,21 @@ def test_console_script_module_runs():
     assert out.stdout.startswith("nlid ")
 
 
-def test_demo_on_user_data(tmp_path, shared_data, capsys):
+def test_demo_on_user_data(tmp_path, shared_data, capsys, monkeypatch):
     csv = shared_data / "cascaded_tanks" / "dataBenchmark.csv"
     out = tmp_path / "tanks"
+    tty, captured = io.StringIO(), sys.stderr
+    tty.isatty = lambda: True  # type: ignore[method-assign]  # where bars would draw
+    monkeypatch.setattr(sys, "stderr", tty)
     assert main(["demo", "--data", str(csv), "--inputs", "uEst", "--outputs", "yEst",
-                 "--models", "hw", "--quick", "--out", str(out)]) == 0
+                 "--models", "hw", "--quick", "--out", str(out), "--quiet"]) == 0
+    monkeypatch.setattr(sys, "stderr", captured)
     html = (out / "index.html").read_text(encoding="utf-8")
     assert 'src="hw_scopes.png"' in html and "Hammerstein-Wiener" in html
-    assert "Sample time: 4 seconds" in capsys.readouterr().out
+    assert "Sample time: 4 seconds" in html
+    # --quiet: only the report's path, and no progress bar even on a terminal
+    assert capsys.readouterr().out == f"{out / 'index.html'}\n"
+    assert tty.getvalue() == ""
     with pytest.raises(SystemExit, match="grey-box"):
         main(["demo", "--data", str(csv), "--inputs", "uEst", "--outputs", "yEst",
               "--out", str(out)])

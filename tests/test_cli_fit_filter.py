@@ -89,12 +89,29 @@ def test_streaming_from_stdin_matches_file(tanks_csv, hw_file, filtered, monkeyp
     np.testing.assert_allclose(table, ref, rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.parametrize("kind", ["arx", "oe"])
-def test_fit_linear_and_filter(kind, tanks_csv, tmp_path, capsys):
+class _Terminal(io.StringIO):
+    """Standard error as a terminal: where progress bars draw unless told not to."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("kind, quiet", [("arx", False), ("oe", False), ("oe", True)])
+def test_fit_linear_and_filter(kind, quiet, tanks_csv, tmp_path, capsys, monkeypatch):
     path = tmp_path / f"{kind}.nlid"
+    tty, captured = _Terminal(), sys.stderr
+    monkeypatch.setattr(sys, "stderr", tty)
     assert main(["fit", str(tanks_csv), "--inputs", "uEst", "--outputs", "yEst", "--ts", "4",
-                 "--model", kind, "--orders", "2,2,1", "-o", str(path)]) == 0
-    assert f"Saved to {path}" in capsys.readouterr().out
+                 "--model", kind, "--orders", "2,2,1", "-o", str(path)]
+                + (["-q"] if quiet else [])) == 0
+    printed = capsys.readouterr().out
+    assert f"Saved to {path}" in printed
+    # the search's bar on a terminal (arx has none), the model display: both off with --quiet
+    assert ("\r" in tty.getvalue()) is (kind == "oe" and not quiet)
+    assert ("Status:" in printed) is not quiet
+    if quiet:
+        assert printed.strip().splitlines() == [printed.strip()]
+    monkeypatch.setattr(sys, "stderr", captured)
     m = nlid.load(path)
     est = nlid.IOData.from_csv(tanks_csv, outputs=["yEst"], inputs=["uEst"], Ts=4.0)
     ref = nlid.arx(est, (2, 2, 1)) if kind == "arx" else nlid.oe(est, (2, 2, 1), max_iter=20)
@@ -102,7 +119,9 @@ def test_fit_linear_and_filter(kind, tanks_csv, tmp_path, capsys):
     np.testing.assert_array_equal(m.F if kind == "oe" else m.A, ref.F if kind == "oe" else ref.A)
     out = tmp_path / "est.csv"
     assert main(["filter", str(path), str(tanks_csv), "--inputs", "uVal", "--outputs", "yVal",
-                 "--kind", "ekf", "--correct-every", "10", "-o", str(out)]) == 0
+                 "--kind", "ekf", "--correct-every", "10", "-o", str(out)]
+                + (["--quiet"] if quiet else [])) == 0
+    assert ("10-step-ahead predicted outputs" in capsys.readouterr().err) is not quiet
     _, table = _read_table(out.read_text())
     assert table.shape[0] == 1024 and np.all(np.isfinite(table))
 
