@@ -94,7 +94,8 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--out", default="nlid-report", help="report folder (default: %(default)s)")
     demo.add_argument("--quick", action="store_true",
-                      help="smaller training budgets for a run of about a minute")
+                      help="smaller training budgets (2 to 5 minutes on two cores, depending "
+                      "on what else runs)")
     demo.add_argument("--models", default="narx,hw,nss,greybox",
                       help="comma-separated model families (default: %(default)s)")
     demo.add_argument("--data", help="run on this CSV/MAT/NPZ file instead of the embedded data")

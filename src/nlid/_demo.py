@@ -323,7 +323,8 @@ def run_demo(
 
     Args:
         out: report folder (created if needed).
-        quick: smaller training budgets (a run of about a minute).
+        quick: smaller training budgets (2 to 5 minutes on two cores, see
+            docs/saving_and_cli.md).
         models: which model families to run: any of ``"narx"``, ``"hw"``, ``"nss"``,
             ``"greybox"`` (the grey box is the robot-arm model and needs the embedded data).
         data: optional IOData of the user's own (one input, one output) instead of the embedded
