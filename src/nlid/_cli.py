@@ -103,6 +103,11 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
                    help="use only this experiment of a multi-experiment file")
 
 
+def _add_quiet_option(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help=f"{what} (errors and warnings still show)")
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nlid",
@@ -119,7 +124,8 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--out", default="nlid-report", help="report folder (default: %(default)s)")
     demo.add_argument("--quick", action="store_true",
-                      help="smaller training budgets for a run of about a minute")
+                      help="smaller training budgets (2 to 5 minutes on two cores, depending "
+                      "on what else runs)")
     demo.add_argument("--models", default="narx,hw,nss,greybox",
                       help="comma-separated model families (default: %(default)s)")
     demo.add_argument("--data", help="run on this CSV/MAT/NPZ file instead of the embedded data")
@@ -127,6 +133,8 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--validation-fraction", type=float, default=0.3,
                       help="share of a single-record file kept for validation (default 0.3)")
     demo.add_argument("--key", type=int, default=5, help="random seed (default 5)")
+    _add_quiet_option(demo, "no progress bars and no step-by-step log: only the report's "
+                      "path is printed")
 
     fit = sub.add_parser("fit", help="identify a model from a data file and save it",
                          description="Identify a model from a CSV, MAT or NPZ file and save it "
@@ -136,6 +144,8 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_model_options(fit)
     fit.add_argument("-o", "--output", required=True,
                      help="model file to write (.nlid); its folder must exist")
+    _add_quiet_option(fit, "no progress bars and no model display: only the saved file's "
+                      "path is printed")
 
     swp = sub.add_parser("sweep", help="fit one model per point of a grid file, in parallel",
                          description=_SWEEP_HELP)
@@ -186,6 +196,7 @@ def _build_parser() -> argparse.ArgumentParser:
     flt.add_argument("-o", "--output", default="-", help="CSV output file (default: stdout)")
     flt.add_argument("--allow-functions", action="store_true",
                      help="allow the model file to import the user functions it names")
+    _add_quiet_option(flt, "no closing line with the fit or the speed")
     return parser
 
 
@@ -251,7 +262,7 @@ def _fit_model(d: Any, *, model: str, orders: tuple[int, int, int], lags: int, u
     if model == "arx":
         return nlid.arx(d, orders)
     if model == "oe":
-        return nlid.oe(d, orders, max_iter=max_iter)
+        return nlid.oe(d, orders, max_iter=max_iter, progress=progress)
     if model == "hw":
         return nlid.nlhw(d, orders, nlid.PiecewiseLinear(breakpoints),
                          nlid.PiecewiseLinear(breakpoints), max_iter=max_iter,
@@ -276,13 +287,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                          f"orders {','.join(map(str, orders))}")
     t0 = time.perf_counter()
     m = _fit_model(d, model=args.model, orders=orders, lags=args.lags, units=args.units,
-                   focus=args.focus, breakpoints=args.breakpoints, max_iter=args.max_iter)
-    print(m)
+                   focus=args.focus, breakpoints=args.breakpoints, max_iter=args.max_iter,
+                   progress=not args.quiet)
+    if not args.quiet:
+        print(m)
+        print()
     try:
         m.save(args.output)
     except OSError as err:
         raise SystemExit(f"nlid: cannot write {args.output!r}: {err}") from None
-    print(f"\nSaved to {args.output} ({time.perf_counter() - t0:.1f} s)")
+    print(f"Saved to {args.output} ({time.perf_counter() - t0:.1f} s)")
     return 0
 
 
@@ -398,7 +412,8 @@ def _cmd_filter(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             n = _stream(filt, ss, sys.stdin, out, args.correct_every, args.missing)
             rate = n / max(time.perf_counter() - t0, 1e-9)
-            print(f"nlid: {n} samples, {rate:.0f} samples/s", file=sys.stderr)
+            if not args.quiet:
+                print(f"nlid: {n} samples, {rate:.0f} samples/s", file=sys.stderr)
             return 0
         # The columns were chosen by --inputs/--outputs in the model's order: names may differ.
         res = nlid.run_filter(filt, d, correct_every=args.correct_every, check_names=False)
@@ -408,8 +423,9 @@ def _cmd_filter(args: argparse.Namespace) -> int:
             row = [f"{res.time[k]:.10g}"] + [f"{v:.10g}" for v in res.outputs[k]]
             out.write(",".join(row + [f"{v:.10g}" for v in res.states[k]]) + "\n")
         fit = np.round(res.fit_percent, 2).tolist() if res.fit_percent is not None else None
-        print(f"nlid: fit of the {args.correct_every}-step-ahead predicted outputs: {fit} %",
-              file=sys.stderr)
+        if not args.quiet:
+            print(f"nlid: fit of the {args.correct_every}-step-ahead predicted outputs: {fit} %",
+                  file=sys.stderr)
         return 0
     finally:
         if out is not sys.stdout:
@@ -583,6 +599,10 @@ def _show_warning(message: Warning | str, category: type[Warning], filename: str
         _default_showwarning(message, category, filename, lineno, file, line)
 
 
+def _silent(_line: str) -> None:
+    """The demo's log under ``--quiet``."""
+
+
 def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.version:
         from . import __version__
@@ -596,8 +616,11 @@ def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         if args.data is not None:
             data = _read_data(args.data, _csv_list(args.inputs), _csv_list(args.outputs),
                               args.ts)
-        run_demo(out=args.out, quick=args.quick, models=_csv_list(args.models) or [],
-                 data=data, validation_fraction=args.validation_fraction, key=args.key)
+        path = run_demo(out=args.out, quick=args.quick, models=_csv_list(args.models) or [],
+                        data=data, validation_fraction=args.validation_fraction, key=args.key,
+                        log=_silent if args.quiet else print, progress=not args.quiet)
+        if args.quiet:
+            print(path)
         return 0
     if args.command == "fit":
         return _cmd_fit(args)

@@ -20,9 +20,9 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from ..core._compare import compare
+from ..core._progress import progress_bar
 from ..core._serialize import save_bytes
 from ..data._data import IOData
 from ._grid import check_fit_keys, grid_points
@@ -226,7 +226,7 @@ def sweep(fit: Callable[..., Any], grid: Any, *, data: Any = None,
     if client is not None and not serial:
         _check_client(client)
     t0 = time.perf_counter()
-    bar = tqdm(total=len(points), desc="nlid.sweep", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(progress, total=len(points), desc="nlid.sweep")
     try:
         if serial:
             used = 1
