@@ -282,8 +282,10 @@ def save(obj: Any, path: str | Path) -> Path:
         The path written.
     """
     path = Path(path)
-    with open(path, "wb") as fh:
-        _write(obj, fh)
+    # The whole archive is built in memory first: an object that cannot be saved raises before
+    # anything is written, so no partial file is left and an existing file stays as it was.
+    data = save_bytes(obj)
+    path.write_bytes(data)
     return path
 
 
