@@ -10,8 +10,44 @@ import numpy as np
 
 from ..data._metrics import aic, aicc, bic, fit_percent, fpe
 
-__all__ = ["EstimationReport", "build_report", "format_summary", "report_to_state",
+__all__ = ["EstimationReport", "StartRecord", "build_report", "format_summary", "report_to_state",
            "report_from_state"]
+
+
+@dataclass(frozen=True)
+class StartRecord:
+    """What one start of a multi-start fit reached.
+
+    Attributes:
+        index: the start's number (0 is the estimator's usual start).
+        training_cost: the criterion the search minimised, at its end (``inf`` when the start
+            failed).
+        validation_cost: mean squared error on the validation record (None without one).
+        fit_percent: fit % per output on the estimation data (empty when not computed).
+        note: why the start failed, if it did.
+    """
+
+    index: int
+    training_cost: float
+    validation_cost: float | None = None
+    fit_percent: tuple[float, ...] = field(default_factory=tuple)
+    note: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (used by the model file)."""
+        return {"index": int(self.index), "training_cost": float(self.training_cost),
+                "validation_cost": (None if self.validation_cost is None
+                                    else float(self.validation_cost)),
+                "fit_percent": [float(v) for v in self.fit_percent], "note": str(self.note)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> StartRecord:
+        """Inverse of :meth:`to_dict`."""
+        v = d.get("validation_cost")
+        return cls(index=int(d["index"]), training_cost=float(d["training_cost"]),
+                   validation_cost=None if v is None else float(v),
+                   fit_percent=tuple(float(x) for x in d.get("fit_percent", ())),
+                   note=str(d.get("note", "")))
 
 
 @dataclass
@@ -36,6 +72,9 @@ class EstimationReport:
         noise_variance: (ny, ny) innovations covariance ``EᵀE/(N − d/ny)``.
         parameter_names, parameter_covariance, parameter_std: the estimated quantities, their
             covariance ``(JᵀΛ⁻¹J)⁻¹`` and standard deviations (empty/None when not computed).
+        starts: one :class:`StartRecord` per start of a multi-start fit
+            (``n_starts > 1``; empty for a single start).
+        best_start: index of the start the model comes from (None for a single start).
     """
 
     method: str
@@ -61,6 +100,8 @@ class EstimationReport:
     parameter_names: list[str] = field(default_factory=list)
     parameter_covariance: np.ndarray | None = None
     parameter_std: dict[str, np.ndarray] = field(default_factory=dict)
+    starts: list[StartRecord] = field(default_factory=list)
+    best_start: int | None = None
 
     def __repr__(self) -> str:
         fit = ", ".join(f"{f:.2f}" for f in np.atleast_1d(self.fit_percent))
@@ -162,8 +203,24 @@ def format_summary(header_lines: Sequence[str], report: EstimationReport | None)
         lines.append(f"MSE: {report.mse:.4g} (summed over the {ny} outputs)"
                      + (f"; noise variance per output: {_fmt_vec(per, '.4g')}"
                         if len(per) == ny else ""))
+    if report.starts:
+        lines.append(_starts_line(report))
     lines.append(f"Elapsed time: {report.elapsed_s:.2f} s")
     return "\n".join(lines)
+
+
+def _starts_line(report: EstimationReport) -> str:
+    """``Starts: 5, best: #3 (training cost ..., validation cost ...)``."""
+    best = next((r for r in report.starts if r.index == report.best_start), None)
+    if best is None:
+        return f"Starts: {len(report.starts)}"
+    what = f"training cost {best.training_cost:.4g}"
+    if best.validation_cost is not None:
+        what += f", validation cost {best.validation_cost:.4g}"
+    failed = sum(not np.isfinite(r.training_cost) for r in report.starts)
+    tail = f"; {failed} failed" if failed else ""
+    return f"Starts: {len(report.starts)}, best: #{best.index} ({what}){tail}"
+
 
 
 # --------------------------------------------------------------------------- saving (nlid format)
@@ -194,7 +251,8 @@ def report_to_state(report: EstimationReport | None, prefix: str,
         raise TypeError(f"'report' must be an EstimationReport or None; got "
                         f"{type(report).__name__}")
     known = set(_REPORT_ARRAYS + _REPORT_FLOATS + _REPORT_INTS + _REPORT_STRS
-                + ("loss_history", "parameter_names", "parameter_covariance", "parameter_std"))
+                + ("loss_history", "parameter_names", "parameter_covariance", "parameter_std",
+                   "starts", "best_start"))
     extra = [f.name for f in fields(report) if f.name not in known]
     if extra:  # a field added to the dataclass later must be added here too, not dropped
         raise TypeError(f"EstimationReport fields {extra} have no saving rule")
@@ -215,6 +273,9 @@ def report_to_state(report: EstimationReport | None, prefix: str,
     meta["parameter_std"] = list(report.parameter_std)
     for i, v in enumerate(report.parameter_std.values()):
         arrays[f"{prefix}/parameter_std/{i}"] = np.asarray(v, dtype=float)
+    if report.starts:  # absent for a single start: files of single fits are unchanged
+        meta["starts"] = [r.to_dict() for r in report.starts]
+        meta["best_start"] = None if report.best_start is None else int(report.best_start)
     return meta
 
 
@@ -240,4 +301,7 @@ def report_from_state(meta: dict[str, Any] | None, arrays: dict[str, np.ndarray]
                                   else None)
     kw["parameter_std"] = {str(n): arr(f"parameter_std/{i}")
                            for i, n in enumerate(meta.get("parameter_std", []))}
+    kw["starts"] = [StartRecord.from_dict(d) for d in meta.get("starts", [])]
+    best = meta.get("best_start")
+    kw["best_start"] = None if best is None else int(best)
     return EstimationReport(**kw)

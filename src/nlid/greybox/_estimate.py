@@ -29,8 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core._failure import EstimationError, ResidualLayout, review_estimate
+from ..core._multistart import check_n_starts, run_in_turn, start_keys, validation_cost
 from ..core._optim import least_squares
-from ..core._report import build_report
+from ..core._report import StartRecord, build_report
 from ..data._data import IOData
 from ..data._validation import as_float_array
 from ._model import GreyBox
@@ -81,6 +82,9 @@ def nlgreyest(
     ftol: float = 1e-5,
     xtol: float = 1e-6,
     progress: bool = True,
+    n_starts: int = 1,
+    key: Any = None,
+    validation: IOData | None = None,
 ) -> GreyBox:
     """Estimate a grey-box model by minimising its simulation (or prediction) error.
 
@@ -102,6 +106,17 @@ def nlgreyest(
             (nx,) / (n_experiments, nx) of fixed values.
         ftol, xtol: termination tolerances (function and step).
         progress: show a progress bar with the loss per iteration.
+        n_starts: number of searches from different starting points, run in turn (default 1,
+            the model's values only). Start 0 is the model's values; each further start draws
+            every free parameter element anew: uniformly between its bounds when both are
+            finite, otherwise its value times a log-uniform factor in [1/2, 2] (a value of 0:
+            uniformly in [-1, 1]), kept within the one finite bound. Initial states keep their
+            start values. The start with the lowest training cost is returned, or with the
+            lowest validation cost when ``validation`` is given; ``report.starts`` lists every
+            start's costs and fit.
+        key: int seed or jax PRNG key of the random starts (required when ``n_starts > 1``).
+        validation: IOData on which every start's model is simulated (mean squared error) to
+            choose among the starts; only used when ``n_starts > 1``.
 
     Returns:
         A new :class:`nlid.GreyBox` with the estimates, ``report`` (fit, MSE, FPE, iterations,
@@ -139,7 +154,13 @@ def nlgreyest(
         raise TypeError(f"'data' must be IOData; got {type(data).__name__}")
     if search not in _SEARCHES:
         raise ValueError(f"'search' must be one of {_SEARCHES}; got {search!r}")
+    n_starts = check_n_starts(n_starts, key)
     model._check_data(data)
+    if validation is not None:
+        if not isinstance(validation, IOData):
+            raise TypeError(f"'validation' must be IOData or None; got "
+                            f"{type(validation).__name__}")
+        model._check_data(validation)
     us, ys, t0s, Ts = model._records(data, None)
     n_exp = len(us)
     core = model._core
@@ -241,25 +262,70 @@ def nlgreyest(
     layout = ResidualLayout(tuple(y.shape[0] for y in y_np), model.ny,
                             subject="the prediction" if correct else "the simulation",
                             hint=_HINT)
-    try:
-        res = least_squares(
-            residual_fn, theta0, method=search, max_iter=max_iter, lower=lower, upper=upper,
-            regularization=reg, jac_fn=jax.jacfwd(residual_fn), ftol=ftol, xtol=xtol,
-            progress=progress, desc="nlgreyest", layout=layout,
-        )
-    except EstimationError:
-        # Say where the solver fails on the initial model, if it does (compiled only in this
-        # case, to keep the normal path at one compilation of the residual and of its Jacobian).
-        _, codes0 = jax.jit(simulate_all)(jnp.asarray(theta0))
-        for e, c in enumerate(codes0):
-            msg = _describe_failure(np.asarray(c), t0s[e], Ts, e, n_exp)
-            if msg is not None:
-                raise StartSimulationError(
-                    f"the initial model cannot be simulated on the data: {msg}: {_HINT}"
-                ) from None
-        raise
-    theta = np.clip(res.theta, lower, upper)
+    jac_fn = jax.jacfwd(residual_fn)  # one object: every start reuses its compilation
 
+    def search_from(th0: np.ndarray) -> Any:
+        try:
+            return least_squares(
+                residual_fn, th0, method=search, max_iter=max_iter, lower=lower, upper=upper,
+                regularization=reg, jac_fn=jac_fn, ftol=ftol, xtol=xtol,
+                progress=progress, desc="nlgreyest", layout=layout,
+            )
+        except EstimationError:
+            # Say where the solver fails on the start, if it does (compiled only in this
+            # case, to keep the normal path at one compilation of the residual and of its
+            # Jacobian).
+            _, codes0 = jax.jit(simulate_all)(jnp.asarray(th0))
+            for e, c in enumerate(codes0):
+                msg = _describe_failure(np.asarray(c), t0s[e], Ts, e, n_exp)
+                if msg is not None:
+                    raise StartSimulationError(
+                        f"the initial model cannot be simulated on the data: {msg}: {_HINT}"
+                    ) from None
+            raise
+
+    def fit_from(th0: np.ndarray) -> tuple[GreyBox, float]:
+        res = search_from(th0)
+        theta = np.clip(res.theta, lower, upper)
+        return _estimated_model(model, data, res, theta, y_np, pvec0, free_p, x0_mat, free_x,
+                                free_x_idx, n_exp, n_tp, n_theta, Ts, search, correct,
+                                estimate_covariance, t_start), float(res.cost)
+
+    if n_starts == 1:
+        return fit_from(theta0)[0]
+    starts = [theta0] + [_random_start(theta0, lower, upper, n_tp, k)
+                         for k in start_keys(key, n_starts)]
+
+    def one(i: int) -> tuple[GreyBox, StartRecord]:
+        m, cost = fit_from(starts[i])
+        v = (None, ()) if validation is None else validation_cost(m, validation)
+        return m, StartRecord(i, cost, v[0], tuple(float(f) for f in m.report.fit_percent))
+
+    best, records, pos = run_in_turn(one, n_starts)
+    best.report.starts, best.report.best_start = records, records[pos].index
+    best.report.elapsed_s = time.perf_counter() - t_start
+    return best
+
+
+def _random_start(theta0: np.ndarray, lower: np.ndarray, upper: np.ndarray, n_tp: int,
+                  key: jax.Array) -> np.ndarray:
+    """A random start of the free parameter elements (see ``nlgreyest(n_starts=)``)."""
+    u = np.asarray(jax.random.uniform(key, (n_tp,), minval=-1.0, maxval=1.0))
+    th = theta0.copy()
+    lo, hi, v = lower[:n_tp], upper[:n_tp], theta0[:n_tp]
+    boxed = np.isfinite(lo) & np.isfinite(hi)
+    draw = np.where(v != 0, v * 2.0 ** u, u)
+    draw = np.where(boxed, lo + (u + 1) / 2 * (hi - lo), np.clip(draw, lo, hi))
+    th[:n_tp] = draw
+    return th
+
+
+def _estimated_model(model: GreyBox, data: IOData, res: Any, theta: np.ndarray,
+                     y_np: list[np.ndarray], pvec0: np.ndarray, free_p: np.ndarray,
+                     x0_mat: np.ndarray, free_x: np.ndarray, free_x_idx: np.ndarray, n_exp: int,
+                     n_tp: int, n_theta: int, Ts: float, search: str, correct: bool,
+                     estimate_covariance: bool, t_start: float) -> GreyBox:
+    """The estimated grey box and its report from the search result."""
     # --- the estimated model
     pvec = pvec0.copy()
     pvec[free_p] = theta[:n_tp]
