@@ -116,3 +116,43 @@ def test_greybox_multistart_by_validation_and_bad_input():
         nlid.nlgreyest(d, start, n_starts=2, progress=False)
     with pytest.raises(TypeError, match="'validation' must be IOData"):
         nlid.nlgreyest(d, start, n_starts=2, key=0, validation=3, progress=False)
+
+
+# --------------------------------------------------------------------------- nonlinear ARX
+def _narx_data():
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-2, 2, 300)
+    y = np.zeros(300)
+    for k in range(1, 300):
+        y[k] = 0.5 * y[k - 1] + np.tanh(2 * u[k - 1]) + 0.01 * rng.standard_normal()
+    return nlid.IOData(y, u, 0.1, output_names="y", input_names="u")
+
+
+@pytest.mark.parametrize("fcn", [nlid.SigmoidNetwork(3), nlid.WaveletNetwork(4)])
+def test_nlarx_multistart_chooses_lowest_cost_and_reproduces(fcn):
+    d = _narx_data()
+    reg = [nlid.LinearRegressor(["y", "u"], [1])]
+    one = nlid.nlarx(d, reg, fcn, max_iter=5, progress=False)
+    m = nlid.nlarx(d, reg, fcn, max_iter=5, progress=False, n_starts=2, key=0)
+    costs = [r.training_cost for r in m.report.starts]
+    assert m.report.best_start == int(np.argmin(costs))
+    # start 0 is the single fit: the same model when it wins, never a worse criterion
+    assert min(costs) <= costs[0]
+    np.testing.assert_allclose(m.report.starts[0].fit_percent, one.report.fit_percent,
+                               rtol=1e-12)
+    assert len(set(costs)) == 2  # the random start differs
+    again = nlid.nlarx(d, reg, fcn, max_iter=5, progress=False, n_starts=2, key=0)
+    assert [r.training_cost for r in again.report.starts] == costs
+    np.testing.assert_array_equal(again.get_theta(), m.get_theta())
+
+
+def test_nlarx_multistart_bad_input():
+    d = _narx_data()
+    reg = [nlid.LinearRegressor(["y", "u"], [1])]
+    with pytest.raises(ValueError, match="pass key="):
+        nlid.nlarx(d, reg, nlid.SigmoidNetwork(2), n_starts=2, progress=False)
+    with pytest.raises(ValueError, match="linear in its parameters"):
+        nlid.nlarx(d, reg, nlid.LinearFcn(), n_starts=2, key=0, progress=False)
+    m = nlid.nlarx(d, reg, nlid.SigmoidNetwork(2), max_iter=1, progress=False)
+    with pytest.raises(ValueError, match="not an estimated model"):
+        nlid.nlarx(d, m, n_starts=2, key=0, progress=False)

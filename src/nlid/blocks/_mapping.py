@@ -157,6 +157,21 @@ class OutputFunction(abc.ABC):
         """False when the initial fit is already the least-squares optimum (linear in params)."""
         return True
 
+    def random_start(self, R: np.ndarray, y: np.ndarray, *, key: jax.Array
+                     ) -> tuple[Params, Params]:
+        """A random start for a multi-start estimation (``nlarx(n_starts=)``).
+
+        Default: :meth:`initialize` seeded by ``key`` (the networks draw their units from it).
+
+        Raises:
+            ValueError: the function is linear in its parameters (one start is the optimum).
+        """
+        if not self.needs_iterations:
+            raise ValueError(f"{type(self).__name__} is linear in its parameters: its one "
+                             "start is the least-squares optimum, so n_starts > 1 has nothing "
+                             "to draw")
+        return self.initialize(R, y, key=key)
+
     def from_linear(self, params: Params, consts: Params, L: Any, d: Any) -> Params:
         """Parameters that make the function the affine map ``(x − r) L + d`` (r = the centre
         of ``consts``): the nonlinear part's output coefficients are set to zero and its inner
@@ -397,6 +412,38 @@ class WaveletNetwork(OutputFunction):
             "c_w": np.array([u[2] for _, u in wv]).reshape(-1, q),
         }
         return _as_jnp(params), _as_jnp({"r": r, "P": P, "Q": Q})
+
+    def random_start(self, R: np.ndarray, y: np.ndarray, *, key: jax.Array
+                     ) -> tuple[Params, Params]:
+        """The units chosen by :meth:`initialize`, moved at random; linear coefficients refitted.
+
+        Every unit's dilation is multiplied by a log-uniform factor in [1/2, 2] and its centre
+        moved by a normal step of 0.5/dilation per coordinate (of the whitened regressors);
+        then the linear term, offset and unit coefficients are solved again by least squares.
+        """
+        params, consts = self.initialize(R, y)
+        R = np.asarray(R, float)
+        y = np.asarray(y, float).reshape(-1)
+        r, P, Q = (np.asarray(consts[k]) for k in ("r", "P", "Q"))
+        Xc = R - r
+        Z = Xc @ Q
+        q = Z.shape[1]
+        ks = jax.random.split(key, 4)
+        out = {k: np.asarray(v) for k, v in params.items()}
+        cols = []
+        for kind, kb, kc in (("s", ks[0], ks[1]), ("w", ks[2], ks[3])):
+            b, c = out[f"b_{kind}"], out[f"c_{kind}"]
+            b = b * 2.0 ** np.asarray(jax.random.uniform(kb, b.shape, minval=-1.0, maxval=1.0))
+            c = c + np.asarray(jax.random.normal(kc, c.shape)) * (0.5 / b)[:, None]
+            out[f"b_{kind}"], out[f"c_{kind}"] = b, c
+            s_ = np.sum((b[None, :, None] * (Z[:, None, :] - c[None])) ** 2, axis=2)
+            cols.append(np.exp(-0.5 * s_) if kind == "s" else (q - s_) * np.exp(-0.5 * s_))
+        A = np.column_stack([Xc @ P, np.ones(len(y)), *cols])
+        coef = _lstsq(A, y)
+        n_l, n_s = P.shape[1], out["b_s"].size
+        out["L"], out["d"] = coef[:n_l], np.asarray(coef[n_l])
+        out["a_s"], out["a_w"] = coef[n_l + 1:n_l + 1 + n_s], coef[n_l + 1 + n_s:]
+        return _as_jnp(out), consts
 
     def evaluate(self, params: Params, consts: Params, r: jax.Array) -> jax.Array:
         xc, y = _linear_part(params, consts, r)

@@ -18,8 +18,9 @@ from jax.flatten_util import ravel_pytree
 
 from ..blocks._mapping import LinearFcn, WaveletNetwork
 from ..core._failure import EstimationError, ResidualLayout, review_estimate
+from ..core._multistart import check_n_starts, run_in_turn, start_keys, validation_cost
 from ..core._optim import least_squares
-from ..core._report import build_report
+from ..core._report import StartRecord, build_report
 from ..data._data import IOData
 from ._model import (
     _SEARCHES,
@@ -119,9 +120,11 @@ def nlarx(
     regularization: Any = None,
     init: Literal["auto", "prediction", "linear"] = "auto",
     output_limits: Any = None,
-    key: Any = 0,
+    key: Any = None,
     progress: bool = True,
     name: str = "",
+    n_starts: int = 1,
+    validation: IOData | None = None,
 ) -> NonlinearARX:
     """Estimate a nonlinear ARX model (MATLAB's ``nlarx``).
 
@@ -152,16 +155,31 @@ def nlarx(
             towards that linear model.
         output_limits: saturation ``(lower, upper)`` of the model output (see
             :class:`NonlinearARX`); ``None`` (default) for none.
-        key: seed or PRNG key for randomised initialisations (sigmoid network, MLP).
+        key: seed or PRNG key for randomised initialisations (sigmoid network, MLP) and for
+            the random starts of ``n_starts > 1`` (then required); ``None`` (default) seeds
+            the single start with 0.
         progress: show a progress bar with the loss per iteration.
         name: model name.
+        n_starts: number of searches from different initialisations, run in turn (default 1).
+            Start 0 is the usual one (as ``n_starts=1``, including ``init``); starts 1, 2, ...
+            draw new units from their own keys (split from ``key``): sigmoid and network
+            functions a new random initialisation, wavelet networks the selected units with
+            randomly moved centres and dilations (see ``WaveletNetwork.random_start``); they
+            skip the linear start of ``init``. The start with the lowest training cost (the
+            searched criterion) is returned, or with the lowest validation cost when
+            ``validation`` is given; ``report.starts`` lists every start. Needs a fresh
+            structure and an output function with parameters to draw (not ``LinearFcn``).
+        validation: IOData on which each start's model is scored (one-step prediction for
+            ``focus="prediction"``, simulation otherwise; mean squared error) to choose among
+            the starts; only used when ``n_starts > 1``.
 
     Returns:
         The estimated :class:`NonlinearARX`; ``m.report`` holds fit, MSE, FPE, iterations,
         termination reason and elapsed time.
 
     Raises:
-        ValueError: bad arguments, or too few usable samples for the regressors.
+        ValueError: bad arguments (e.g. ``n_starts > 1`` without ``key``, with a given model or
+            a linear output function), or too few usable samples for the regressors.
         EstimationError: a regressor is non-finite on the data (e.g. a custom function outside
             its domain), or the one-step prediction (or simulation) from the start is
             non-finite or overflows; the message names the first sample.
@@ -193,6 +211,47 @@ def nlarx(
         raise ValueError(f"'search' must be one of {_SEARCHES}; got {search!r}")
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
         raise ValueError(f"'max_iter' must be a non-negative integer; got {max_iter!r}")
+    n_starts = check_n_starts(n_starts, key)
+    if validation is not None and not isinstance(validation, IOData):
+        raise TypeError(f"'validation' must be IOData or None; got {type(validation).__name__}")
+    if init not in ("auto", "prediction", "linear"):
+        raise ValueError(f"'init' must be 'auto', 'prediction' or 'linear'; got {init!r}")
+    if n_starts > 1 and isinstance(regressors, NonlinearARX):
+        raise ValueError("n_starts > 1 draws new initialisations: pass regressors and an "
+                         "output function, not an estimated model (its parameters are one start)")
+    keys = [0 if key is None else key, *start_keys(key, n_starts)]
+
+    def one(i: int) -> tuple[NonlinearARX, float | None]:
+        return _fit_one(data, regressors, output_fcn, i, keys[i], focus=focus, search=search,
+                        max_iter=max_iter, regularization=regularization, init=init,
+                        output_limits=output_limits, progress=progress, name=name,
+                        t_start=t_start)
+
+    if n_starts == 1:
+        return one(0)[0]
+
+    def scored(i: int) -> tuple[NonlinearARX, StartRecord]:
+        m, cost = one(i)
+        v = (None if validation is None else
+             validation_cost(m, validation, 1 if focus == "prediction" else np.inf)[0])
+        fit = tuple(float(f) for f in m.report.fit_percent)
+        return m, StartRecord(i, float(m.report.mse if cost is None else cost), v, fit)
+
+    best, records, pos = run_in_turn(scored, n_starts)
+    best.report.starts, best.report.best_start = records, records[pos].index
+    best.report.elapsed_s = time.perf_counter() - t_start
+    return best
+
+
+def _fit_one(data: IOData, regressors: Any, output_fcn: Any, start: int, key: Any, *,
+             focus: str, search: str, max_iter: int, regularization: Any, init: str,
+             output_limits: Any, progress: bool, name: str, t_start: float
+             ) -> tuple[NonlinearARX, float | None]:
+    """One start of :func:`nlarx`: start 0 the usual initialisation, others a random one.
+
+    Returns:
+        The model and the searched criterion at its end (None without a search).
+    """
     if isinstance(regressors, NonlinearARX):
         regressors._require_fitted()
         model = copy.deepcopy(regressors)
@@ -217,13 +276,12 @@ def nlarx(
             f"'data' gives {n_rows} usable samples after the largest lag ({D}); at least "
             f"{rs.n_regressors + 2} are needed for {rs.n_regressors} regressors"
         )
-    if init not in ("auto", "prediction", "linear"):
-        raise ValueError(f"'init' must be 'auto', 'prediction' or 'linear'; got {init!r}")
     model.estimation_start = "given model"
     if fresh:
-        _initialize(model, ys, us, key)
-        model.estimation_start = "one-step least squares"
-        if focus == "simulation" and init != "prediction" and max_iter > 0 \
+        _initialize(model, ys, us, key, random_start=start > 0)
+        model.estimation_start = ("one-step least squares" if start == 0
+                                  else f"random start #{start}")
+        if focus == "simulation" and init != "prediction" and max_iter > 0 and start == 0 \
                 and not isinstance(model.output_fcn, LinearFcn):
             _linear_start(model, ys, us, init, search=search, max_iter=int(max_iter),
                           progress=progress)
@@ -232,6 +290,7 @@ def nlarx(
     termination = "Non-iterative estimation (least squares for the linear parameters)."
     needs_search = max_iter > 0 and (model.output_fcn.needs_iterations or focus == "simulation"
                                      or regularization is not None)
+    cost = None
     if needs_search:
         resid, _ = _residual_functions(model, ys, us, focus)
         reg = _parse_regularization(regularization, theta0)
@@ -241,11 +300,12 @@ def nlarx(
         model.set_theta(res.theta)
         iterations, n_fev, history = res.n_iter, res.n_fev, res.history
         termination = res.termination
+        cost = float(res.cost)
     _finish(model, data, ys, us, focus=focus, search=search if needs_search else "none",
             iterations=iterations, n_fev=n_fev, termination=termination, history=history,
             elapsed=time.perf_counter() - t_start)
     model.record_state_prior(data)
-    return model
+    return model, cost
 
 
 def _linear_start(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray], init: str,
@@ -367,8 +427,9 @@ def _normalized_regressors(model: NonlinearARX, ys: list[np.ndarray], us: list[n
 
 
 def _initialize(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray],
-                key: Any) -> None:
-    """Normalisation from the estimation regressors, then the non-iterative fit per output."""
+                key: Any, *, random_start: bool = False) -> None:
+    """Normalisation from the estimation regressors, then the non-iterative fit per output
+    (``random_start``: the output function's random start instead)."""
     rs = model.regressor_set
     R, Y = _measured_regressors(model, ys, us)
     if R.shape[0] < rs.n_regressors + 2:
@@ -387,7 +448,8 @@ def _initialize(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray],
                             else key, model.ny)
     params, consts = [], []
     for j in range(model.ny):
-        p, c = model.output_fcn.initialize(Rn, (Y[:, j] - oc[j]) / osc[j], key=keys[j])
+        init = model.output_fcn.random_start if random_start else model.output_fcn.initialize
+        p, c = init(Rn, (Y[:, j] - oc[j]) / osc[j], key=keys[j])
         params.append(jax.tree_util.tree_map(np.asarray, p))
         consts.append(jax.tree_util.tree_map(np.asarray, c))
     model.parameters, model.constants = params, consts
