@@ -156,3 +156,43 @@ def test_nlarx_multistart_bad_input():
     m = nlid.nlarx(d, reg, nlid.SigmoidNetwork(2), max_iter=1, progress=False)
     with pytest.raises(ValueError, match="not an estimated model"):
         nlid.nlarx(d, m, n_starts=2, key=0, progress=False)
+
+
+# --------------------------------------------------------------------------- neural state space
+def _nss_problem():
+    from scipy.signal import lfilter
+
+    u = np.random.default_rng(0).uniform(-2, 2, 120)
+    x = lfilter([0, 1], [1, -0.5], np.tanh(u))
+    d = nlid.IOData([x[:60], x[60:]], [u[:60], u[60:]], 0.1)
+    m0 = nlid.NeuralStateSpace(1, 1, 1, 0.1, state_network=nlid.MLP([4]), key=0)
+    return d, m0
+
+
+def test_nlssest_multistart_vmapped_equals_single_trainings():
+    d, m0 = _nss_problem()
+    kw = dict(epochs=30, learning_rate=0.05, progress=False)
+    single = nlid.nlssest(d, m0, **kw)
+    m = nlid.nlssest(d, m0, n_starts=3, key=1, **kw)
+    costs = [r.training_cost for r in m.report.starts]
+    assert m.report.best_start == int(np.argmin(costs))
+    # start 0 of the batch is the single training (same weights, same loss history)
+    assert costs[0] == pytest.approx(single.report.loss_history[-1], rel=1e-9)
+    assert len(set(costs)) == 3
+    np.testing.assert_allclose(m.report.loss_history[-1], min(costs), rtol=1e-12)
+    again = nlid.nlssest(d, m0, n_starts=3, key=1, **kw)
+    assert [r.training_cost for r in again.report.starts] == costs
+    assert "Starts: 3, best: #" in str(m)
+
+
+def test_nlssest_multistart_by_held_out_experiment_and_bad_input():
+    d, m0 = _nss_problem()
+    m = nlid.nlssest(d, m0, epochs=10, learning_rate=0.05, progress=False, n_starts=2, key=0,
+                     validate_last_experiment=True)
+    vals = [r.validation_cost for r in m.report.starts]
+    assert m.report.best_start == int(np.argmin(vals))
+    with pytest.raises(ValueError, match="pass key="):
+        nlid.nlssest(d, m0, n_starts=2, progress=False)
+    with pytest.raises(ValueError, match="not combined with n_starts"):
+        nlid.nlssest(d, m0, n_starts=2, key=0, patience=3, validate_last_experiment=True,
+                     progress=False)

@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..blocks._mlp import MLP
 from ..core._failure import EstimationError, review_estimate
+from ..core._multistart import check_n_starts, select_start, start_keys
 from ..core._progress import progress_bar
-from ..core._report import build_report
+from ..core._report import StartRecord, build_report
 from ..data._data import IOData
 from ..data._validation import check_positive
 from ._model import NeuralStateSpace, NSSCore, _as_key
@@ -120,6 +122,7 @@ def nlssest(
     eps: float = 1e-8,
     epochs_per_call: int = 25,
     progress: bool = True,
+    n_starts: int = 1,
 ) -> NeuralStateSpace:
     """Train a neural state-space model on measured states and outputs (MATLAB's ``nlssest``).
 
@@ -152,6 +155,14 @@ def nlssest(
         epochs_per_call: epochs run inside one compiled call (the bar updates in between); 1 when
             early stopping is on, so that it acts after exactly ``patience`` epochs.
         progress: show a tqdm bar with the training and validation loss.
+        n_starts: number of trainings from different initial weights, run side by side in one
+            compiled loop (``vmap`` over the weights; default 1). Start 0 is ``model``'s
+            weights; start i > 0 draws new weights for every network from the network's
+            ``weights_init`` with a key split from ``key`` (then required); a state network
+            whose output layer is zero (``state_init="identity"``) keeps it zero. The start
+            with the lowest final training loss is returned, or with the lowest loss on the
+            held-out last experiment with ``validate_last_experiment``; ``report.starts``
+            lists every start. Not combined with ``patience``.
 
     Raises:
         TypeError: ``model`` is not a NeuralStateSpace, ``data`` not IOData, or an integer
@@ -218,6 +229,10 @@ def nlssest(
     if schedule not in ("cosine", "constant"):
         raise ValueError(f"'schedule' must be 'cosine' or 'constant'; got {schedule!r}")
     weight_decay = check_positive(weight_decay, "weight_decay", allow_zero=True)
+    n_starts = check_n_starts(n_starts, key)
+    if n_starts > 1 and patience is not None:
+        raise ValueError("'patience' (early stopping) is not combined with n_starts > 1; pass "
+                         "one of them")
     epochs_per_call = min(_int(epochs_per_call, "epochs_per_call", 1), epochs)
     ys, us = data.ys, data.us
     if validate_last_experiment:
@@ -263,8 +278,14 @@ def nlssest(
         xv = uv = yv = wv = None
     params, static = eqx.partition(model.core, eqx.is_inexact_array)
     opt, step = _make_step(static, lr_spec, float(beta1), float(beta2), float(eps), loss,
-                           weight_decay, dt, validate_last_experiment)
-    opt_state = opt.init(params)
+                           weight_decay, dt, validate_last_experiment, n_starts > 1)
+    if n_starts > 1:
+        cores = [model.core] + [_random_core(model.core, k) for k in start_keys(key, n_starts)]
+        params = jax.tree_util.tree_map(
+            lambda *a: jnp.stack(a), *[eqx.partition(c, eqx.is_inexact_array)[0] for c in cores])
+        opt_state = jax.vmap(opt.init)(params)
+    else:
+        opt_state = opt.init(params)
 
     # Index plan: each update uses `bsz` segment indices with weights (0 = padding of the last
     # mini-batch), so every call has the same shapes and compiles once.
@@ -290,6 +311,8 @@ def nlssest(
     bar = progress_bar(progress, total=epochs, desc="nlssest (adam)")
     done = 0
     findings: list[str] = []
+    start_hist: list[np.ndarray] = []  # n_starts > 1: (starts, epochs) blocks
+    start_val: list[np.ndarray] = []
     try:
         while done < epochs:
             k = min(epochs_per_call, epochs - done)
@@ -298,6 +321,17 @@ def nlssest(
             params, opt_state, tl, vl = step(params, opt_state, x0, u, y, w, xv, uv, yv, wv,
                                              jnp.asarray(idx), jnp.asarray(bw),
                                              jnp.asarray(active))
+            if n_starts > 1:  # (starts, updates): every start's loss in its own history
+                tls = np.asarray(tl)[:, : k * n_batches].reshape(n_starts, k, n_batches)
+                start_hist.append(tls.mean(axis=2))
+                if validate_last_experiment:
+                    start_val.append(np.asarray(vl)[:, : k * n_batches]
+                                     .reshape(n_starts, k, n_batches)[:, :, 0])
+                done += k
+                bar.set_postfix({"best loss": f"{np.nanmin(tls.mean(axis=2)[:, -1]):.4g}"},
+                                refresh=False)
+                bar.update(k)
+                continue
             first_update = float(np.asarray(tl)[0])  # loss of the weights before this call
             tl = np.asarray(tl)[: k * n_batches].reshape(k, n_batches).mean(axis=1)
             train_hist += tl.tolist()
@@ -337,6 +371,12 @@ def nlssest(
                     break
     finally:
         bar.close()
+    records: list[StartRecord] = []
+    if n_starts > 1:
+        params, train_hist, val_hist, records, best_start = _choose_start(
+            params, np.concatenate(start_hist, axis=1),
+            np.concatenate(start_val, axis=1) if start_val else None, static, loss, dt,
+            (xv, uv, yv, wv) if validate_last_experiment else None)
     # Training loss of the returned weights (of the batch before their update).
     final_loss = train_hist[-1]
     if patience is not None and best[0] < np.inf:
@@ -366,12 +406,59 @@ def nlssest(
                     hint=_TRAIN_HINT if findings else _RESULT_HINT,
                     start_cost=train_hist[0], final_cost=final_loss,
                     cost_name="training loss")
+    if records:
+        trained.report.starts = records
+        trained.report.best_start = best_start
     trained.noise_variance = trained.report.noise_variance
     dx = np.concatenate([a - b[:, :nx] for a, b in zip(xs, train_data.ys, strict=True)])
     dx = dx[np.all(np.isfinite(dx), axis=1)]
     trained.process_noise = np.atleast_2d(np.cov(dx, rowvar=False)) if len(dx) > 1 else None
     trained.record_state_prior(train_data)
     return trained
+
+
+def _random_core(core: NSSCore, key: jax.Array) -> NSSCore:
+    """``core`` with new weights drawn from each network's initialiser (see ``n_starts``)."""
+    k_state, k_out = jax.random.split(key)
+
+    def redraw(net: MLP, k: jax.Array, keep_zero_output: bool) -> MLP:
+        new = net.build(net.n_in, net.n_out, key=k)
+        if keep_zero_output:
+            new = eqx.tree_at(lambda n: (n.weights[-1], n.biases[-1]), new,
+                              (jnp.zeros_like(new.weights[-1]), jnp.zeros_like(new.biases[-1])))
+        return new
+
+    sn = core.state_net
+    zero_out = not (np.any(np.asarray(sn.weights[-1])) or np.any(np.asarray(sn.biases[-1])))
+    out = eqx.tree_at(lambda c: c.state_net, core, redraw(sn, k_state, zero_out))
+    if core.output_net is not None:
+        out = eqx.tree_at(lambda c: c.output_net, out, redraw(core.output_net, k_out, False))
+    return out
+
+
+def _choose_start(params: Any, hist: np.ndarray, val: np.ndarray | None, static: NSSCore,
+                  loss: str, dt: float, held_out: tuple[jax.Array, ...] | None
+                  ) -> tuple[Any, list[float], list[float], list[StartRecord], int]:
+    """The chosen start of a batched training: its weights, histories, and every record.
+
+    The training cost of a start is its loss in the last epoch (as for one start); the
+    validation cost is the loss of its final weights on the held-out experiment.
+    """
+    vcost = None
+    if held_out is not None:
+        err_fn = jnp.abs if loss == "mae" else jnp.square
+        data_loss, _ = _make_losses(static, err_fn, 0.0, dt)
+        xv, uv, yv, wv = held_out
+        vcost = np.asarray(jax.jit(jax.vmap(data_loss, in_axes=(0, None, None, None, None,
+                                                                None)))(
+            params, xv, uv, yv, wv, jnp.ones(1)))
+    records = [StartRecord(i, float(hist[i, -1]) if np.isfinite(hist[i, -1]) else np.inf,
+                           None if vcost is None else float(vcost[i]))
+               for i in range(hist.shape[0])]
+    best = select_start(records)
+    chosen = jax.tree_util.tree_map(lambda a: a[best], params)
+    return (chosen, hist[best].tolist(), [] if val is None else val[best].tolist(), records,
+            best)
 
 
 def _start_failure(model: NeuralStateSpace, static: NSSCore, x0: jax.Array, u: jax.Array,
@@ -417,11 +504,12 @@ def _make_losses(static: NSSCore, err_fn: Any, weight_decay: float, dt: float):
 
 @functools.lru_cache(maxsize=16)
 def _make_step(static: NSSCore, learning_rate: Any, b1: float, b2: float, eps: float, loss: str,
-               weight_decay: float, dt: float, validate: bool):
+               weight_decay: float, dt: float, validate: bool, batched: bool = False):
     """Adam and the jit-compiled training step (a scan over updates: batch loss, grad, Adam).
 
     Cached on the model structure and the options, so repeated trainings of the same structure
-    reuse the compiled step.
+    reuse the compiled step. ``batched``: the step maps over a leading axis of the weights and
+    Adam states (several starts in one compiled loop), the data shared.
     """
     if isinstance(learning_rate, tuple):  # ("cosine", initial rate, number of updates)
         learning_rate = optax.cosine_decay_schedule(learning_rate[1], learning_rate[2])
@@ -430,7 +518,6 @@ def _make_step(static: NSSCore, learning_rate: Any, b1: float, b2: float, eps: f
     data_loss, total_loss = _make_losses(static, err_fn, weight_decay, dt)
     grad_fn = jax.value_and_grad(total_loss)
 
-    @jax.jit
     def step(params, opt_state, x0, u, y, w, xv, uv, yv, wv, idx, bw, active):
         def one(carry, ib):
             p, s = carry
@@ -448,4 +535,6 @@ def _make_step(static: NSSCore, learning_rate: Any, b1: float, b2: float, eps: f
         (params, opt_state), (tl, vl) = jax.lax.scan(one, (params, opt_state), (idx, bw, active))
         return params, opt_state, tl, vl
 
-    return opt, step
+    if batched:
+        return opt, jax.jit(jax.vmap(step, in_axes=(0, 0) + (None,) * 11))
+    return opt, jax.jit(step)
