@@ -12,22 +12,24 @@ The runner sees a filter only through the protocols of ``_protocols``: the objec
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from functools import partial
-from typing import Any
+from typing import Any, NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..data._data import IOData
 from ..data._metrics import fit_percent
 from ..data._validation import as_float_array
-from ._common import STATUS_OK, cached_jit, raise_status, zero_info
+from ._common import STATUS_OK, raise_status
+from ._longrun import FilterSummary, is_chunk_iterator, run_summary
 from ._measurement import Measurement
 from ._protocols import FilterCore, OnlineFilter
+from ._scan import MAX_UNROLL, compiled_run
 
-__all__ = ["FilterResult", "run_filter", "prepare_data", "check_data_against_form"]
+__all__ = ["FilterResult", "FilterSummary", "run_filter", "prepare_data",
+           "check_data_against_form"]
 
 
 @dataclass
@@ -143,143 +145,6 @@ def check_data_against_form(filt: Any, data: Any, *, check_ts: bool = True,
                 "run_filter if the data are right")
 
 
-def _scan_impl(core: FilterCore, meas_static: tuple, keep_cross: bool, keep_cov: bool, params: Any,
-               mnoises: tuple,
-               rates: tuple, st0: Any, Y: jax.Array, U: jax.Array, args: tuple
-               ) -> tuple[Any, ...]:
-    """The whole-record run (jitted): see the module docstring for the order of operations."""
-    ny_primary = meas_static[0][0].ny or Y.shape[1]
-
-    def body(st: Any, inp: tuple) -> tuple[Any, tuple]:
-        u, y, k = inp
-        xp, Pp = core.moments(st)
-        yhat = core.output(params, st, u, args) if core.has_output else jnp.zeros(0)
-        ll = jnp.zeros(())
-        status = jnp.zeros((), jnp.int32)
-        g = jnp.zeros(())
-        yc = jnp.zeros(ny_primary)
-        flags = []
-        for (spec, cols, primary), mnoise, (every, offset) in zip(meas_static, mnoises, rates,
-                                                                   strict=True):
-            yj = y[jnp.asarray(cols)]
-            due = (k % every == offset) & jnp.all(jnp.isfinite(yj))
-            ysafe = jnp.where(due, yj, 0.0)
-
-            def do(s: Any, spec: Any = spec, mnoise: Any = mnoise, ysafe: Any = ysafe) -> Any:
-                return core.correct(params, s, ysafe, u, args, spec, mnoise)
-
-            st, info = jax.lax.cond(due, do, lambda s, do=do: (s, zero_info(lambda t: do(t)[1], s)),
-                                    st)
-            ll = ll + info.loglik
-            status = status | info.status
-            flags.append(due)
-            if primary and core.correlated:
-                g = due.astype(jnp.float64)
-                yc = ysafe
-        # Moments after the corrections (without one st is unchanged and these equal xp, Pp);
-        # the covariances are left to dead-code elimination when they are not stored.
-        xc, Pc = core.moments(st)
-        if not keep_cov:
-            Pp = Pc = jnp.zeros((0, 0))
-        st, cross, status_p = core.predict(params, st, u, args, yc, g)
-        out = (xp, Pp, xc, Pc, yhat, ll, status | status_p, jnp.stack(flags))
-        if keep_cross:
-            out = out + (cross,)
-        return st, out
-
-    ks = jnp.arange(Y.shape[0])
-    _, outs = jax.lax.scan(body, st0, (U, Y, ks))
-    return outs
-
-
-# Largest correction period run by the blocked scan (its body holds ``every`` predicts, so its
-# compile time grows with it); longer periods use the per-step scan.
-_MAX_UNROLL = 16
-
-
-def _blocked_scan_impl(core: FilterCore, spec: Any, keep_cross: bool, keep_cov: bool, every: int,
-                       params: Any, mnoise: Any, st0: Any, Y: jax.Array, U: jax.Array,
-                       args: tuple) -> tuple[Any, ...]:
-    """The whole-record run for the filter's own measurement every ``every``-th sample (jitted).
-
-    Same order of operations and results as :func:`_scan_impl`, arranged as a scan over blocks
-    of ``every`` samples: one (conditional) correction and predict, then ``every − 1`` plain
-    predicts unrolled in the same loop body. On CPU the per-step cost of a 10-state Kalman
-    filter is mostly fixed overhead (loop iteration, ``cond``, rate test); this removes it from
-    the steps without a measurement (measured: 10–25 % faster EKF/UKF runs at ``every = 10``;
-    an inner ``lax.scan`` instead of the unrolled predicts was slower than the flat scan). The
-    record is padded to whole blocks (NaN outputs: no corrections) and the padded steps are
-    dropped. The results are bitwise those of :func:`_scan_impl` for the EKF; the UKF's differ
-    by rounding (XLA fuses the two programs differently, and the α = 1e-3 weights amplify it:
-    ~1e-8 on the 14-state benchmark model, tested).
-    """
-    n, ny = Y.shape
-    nb = -(-n // every)
-    pad = nb * every - n
-    if pad:
-        Y = jnp.concatenate([Y, jnp.full((pad, ny), jnp.nan, Y.dtype)])
-        U = jnp.concatenate([U, jnp.zeros((pad, U.shape[1]), U.dtype)])
-    Yb = Y[::every]
-    Ub = U.reshape(nb, every, U.shape[1])
-    ny_primary = spec.ny or ny
-    yc0 = jnp.zeros(ny_primary)
-    g0 = jnp.zeros(())
-    no_cov = jnp.zeros((0, 0))
-    # The loop stores the predicted moments once per sample and the corrected ones once per
-    # block (they coincide at the samples without a measurement); the full corrected arrays are
-    # assembled after the loop (measured: EKF 226k -> 249k steps/s on the 14-state benchmark).
-
-    def moments(st: Any) -> tuple[jax.Array, jax.Array]:
-        x, P = core.moments(st)
-        return x, (P if keep_cov else no_cov)
-
-    def output(st: Any, u: jax.Array) -> jax.Array:
-        return core.output(params, st, u, args) if core.has_output else jnp.zeros(0)
-
-    def inner(st: Any, u: jax.Array) -> tuple[Any, tuple]:
-        xp, Pp = moments(st)
-        yhat = output(st, u)
-        st, cross, status = core.predict(params, st, u, args, yc0, g0)
-        out = (xp, Pp, yhat, jnp.zeros(()), status, jnp.zeros((1,), bool))
-        return st, (out + (cross,) if keep_cross else out)
-
-    def do(s: Any, ysafe: jax.Array, u: jax.Array) -> Any:
-        return core.correct(params, s, ysafe, u, args, spec, mnoise)
-
-    def outer(st: Any, inp: tuple) -> tuple[Any, tuple]:
-        ub, y = inp
-        u = ub[0]
-        xp, Pp = moments(st)
-        yhat = output(st, u)
-        due = jnp.all(jnp.isfinite(y))
-        ysafe = jnp.where(due, y, 0.0)
-        st, info = jax.lax.cond(
-            due, lambda s: do(s, ysafe, u),
-            lambda s: (s, zero_info(lambda t: do(t, ysafe, u)[1], s)), st)
-        # Without a correction st is unchanged, so these equal (xp, Pp).
-        xc, Pc = moments(st)
-        if core.correlated:
-            g, yc = due.astype(jnp.float64), ysafe
-        else:
-            g, yc = g0, yc0
-        st, cross, status_p = core.predict(params, st, u, args, yc, g)
-        out0 = (xp, Pp, yhat, info.loglik, info.status | status_p, due[None])
-        if keep_cross:
-            out0 = out0 + (cross,)
-        outs = [out0]
-        for j in range(1, every):
-            st, o = inner(st, ub[j])
-            outs.append(o)
-        return st, (tuple(jnp.stack(z) for z in zip(*outs, strict=True)), (xc, Pc))
-
-    _, (outs, (xc0, pc0)) = jax.lax.scan(outer, st0, (Ub, Yb))
-    xp_b, pp_b = outs[0], outs[1]
-    xc_b = xp_b.at[:, 0].set(xc0)
-    pc_b = pp_b.at[:, 0].set(pc0) if keep_cov else pp_b
-    full = (xp_b, pp_b, xc_b, pc_b) + tuple(outs[2:])
-    return tuple(o.reshape((nb * every,) + o.shape[2:])[:n] for o in full)
-
-
 def _measurement_list(filt: OnlineFilter, correct_every: int, measurements: Any, ny_data: int
                       ) -> tuple[tuple, tuple, tuple]:
     """Static part (spec, columns, primary), noise arrays and (every, offset) per measurement.
@@ -324,6 +189,76 @@ def _measurement_list(filt: OnlineFilter, correct_every: int, measurements: Any,
     return tuple(static), tuple(noises), tuple(rates)
 
 
+class _Plan(NamedTuple):
+    """What a run compiles for: the static measurement list, the noise and rate arrays."""
+
+    core: FilterCore
+    meas_static: tuple
+    mnoises: tuple
+    rates: tuple
+    blocked: int | None
+    period: int  # every measurement's period divides it (chunk lengths are multiples of it)
+
+
+def _plan(filt: OnlineFilter, correct_every: int, measurements: Any, ny: int, nu_data: int
+          ) -> _Plan:
+    nu = getattr(filt, "nu", None)
+    if nu is not None and nu_data != nu:
+        raise ValueError(f"The data have {nu_data} input(s) but the filter expects {nu}")
+    meas_static, mnoises, rates = _measurement_list(filt, correct_every, measurements, ny)
+    core = filt.core
+    every = int(correct_every)
+    # The filter's own measurement at a fixed rate: the blocked scan (compiled per rate). Not
+    # for the particle filter, whose large carried state made it slower.
+    blocked = (every if measurements is None and core.kind in ("ekf", "ukf")
+               and every <= MAX_UNROLL else None)
+    period = math.lcm(*(int(e) for e, _ in rates))
+    rates = tuple((jnp.asarray(e, jnp.int32), jnp.asarray(o, jnp.int32)) for e, o in rates)
+    return _Plan(core, meas_static, mnoises, rates, blocked, period)
+
+
+def _axes(filt: OnlineFilter, measurements: Any, args: tuple) -> tuple:
+    """``vmap`` axes of ``(params, mnoises, rates, st0, Y, U, args)`` for a batch of records.
+
+    A fleet (an object with ``n_units``) batches its parameters, states, own measurement noise
+    and per-unit function arguments (``unit_args``); the experiments of one filter share them.
+    """
+    fleet = getattr(filt, "n_units", None) is not None
+    pa = 0 if fleet else None
+    n_meas = 1 if measurements is None else len(measurements)
+    ma = (pa,) if measurements is None else (None,) * n_meas
+    n_unit_args = len(filt.unit_args) if fleet else 0
+    aa = (0,) * n_unit_args + (None,) * len(args)
+    return (pa, ma, None, pa, 0, 0, aa)
+
+
+def _all_args(filt: OnlineFilter, args: tuple) -> tuple:
+    return tuple(getattr(filt, "unit_args", ())) + tuple(args)
+
+
+def _result(core: FilterCore, outs: list, y: np.ndarray, t: np.ndarray, keep_cov: bool,
+            keep_cross: bool, where: str = "") -> FilterResult:
+    """The :class:`FilterResult` of one record from the scan's outputs (checks the status)."""
+    xp, Pp, xc, Pc, yhat, ll, status, flags = outs[:8]
+    bad = np.flatnonzero(status != STATUS_OK)
+    if bad.size:
+        k = int(bad[0])
+        raise_status(int(status[k]), f"{where} at sample {k} (time {t[k]:g})")
+    fit = None
+    if core.has_output and yhat.shape == y.shape:
+        ok = np.all(np.isfinite(y), axis=1)
+        if ok.sum() > 1:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                fit = fit_percent(y[ok], yhat[ok])
+    return FilterResult(
+        states=xc, covariances=Pc if keep_cov else None, predicted_states=xp,
+        predicted_covariances=Pp if keep_cov else None,
+        outputs=yhat if core.has_output else None, log_likelihood=float(ll.sum()),
+        fit_percent=fit, log_likelihoods=ll, corrected=flags.astype(bool), time=t,
+        cross_covariances=outs[8] if keep_cross else None,
+    )
+
+
 def _run_one(filt: OnlineFilter, y: np.ndarray, u: np.ndarray, t: np.ndarray, correct_every: int,
              measurements: Any, args: tuple, keep_cross: bool, keep_cov: bool = True
              ) -> FilterResult:
@@ -343,47 +278,69 @@ def _run_one(filt: OnlineFilter, y: np.ndarray, u: np.ndarray, t: np.ndarray, co
         ValueError: the data do not fit the filter or its measurements.
         NotPositiveDefiniteError, FilterDivergedError: a step failed (names the first sample).
     """
-    nu = getattr(filt, "nu", None)
-    if nu is not None and u.shape[1] != nu:
-        raise ValueError(f"The data have {u.shape[1]} input(s) but the filter expects {nu}")
-    meas_static, mnoises, rates = _measurement_list(filt, correct_every, measurements,
-                                                    y.shape[1])
-    core = filt.core
-    every = int(correct_every)
-    if measurements is None and core.kind in ("ekf", "ukf") and every <= _MAX_UNROLL:
-        # The filter's own measurement at a fixed rate: the blocked scan (compiled per rate).
-        # Not for the particle filter, whose large carried state made it slower.
-        spec = meas_static[0][0]
-        fn = cached_jit((core, "blocked", spec, keep_cross, keep_cov, every),
-                        lambda: partial(_blocked_scan_impl, core, spec, keep_cross, keep_cov,
-                                        every))
-        outs = fn(filt.core_params, mnoises[0], filt.core_state, jnp.asarray(y), jnp.asarray(u),
-                  tuple(args))
+    pl = _plan(filt, correct_every, measurements, y.shape[1], u.shape[1])
+    fn = compiled_run(pl.core, pl.meas_static, keep_cross, keep_cov, pl.blocked, None)
+    outs = fn(filt.core_params, pl.mnoises, pl.rates, filt.core_state, jnp.asarray(y),
+              jnp.asarray(u), tuple(args))
+    return _result(pl.core, [np.asarray(o) for o in outs], y, t, keep_cov, keep_cross)
+
+
+def _stack(recs: list, pad: bool) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """The records as (B, N, ny) and (B, N, nu) arrays, shorter ones padded (NaN outputs)."""
+    lengths = [r[0].shape[0] for r in recs]
+    n = max(lengths)
+    if not pad and len(set(lengths)) > 1:
+        raise ValueError(f"The records have unequal lengths {lengths[:8]}"
+                         f"{' ...' if len(lengths) > 8 else ''}; pass pad=True to pad the shorter "
+                         "ones with missing outputs (the padded samples are not returned)")
+    shapes = {(r[0].shape[1], r[1].shape[1]) for r in recs}
+    if len(shapes) > 1:
+        raise ValueError(f"The records differ in their numbers of outputs/inputs: {sorted(shapes)}")
+    Y = np.full((len(recs), n, recs[0][0].shape[1]), np.nan)
+    U = np.empty((len(recs), n, recs[0][1].shape[1]))
+    for b, (y, u, _) in enumerate(recs):
+        k = y.shape[0]
+        Y[b, :k] = y
+        U[b, :k] = u
+        U[b, k:] = u[-1] if k and u.shape[1] else 0.0  # finite inputs through the padding
+    return Y, U, lengths
+
+
+def _run_batch(filt: OnlineFilter, recs: list, correct_every: int, measurements: Any,
+               args: tuple, keep_cov: bool, pad: bool, stacked: tuple | None = None
+               ) -> list[FilterResult]:
+    """Several records in one ``vmap``-ed compiled run (experiments of one IOData or a fleet)."""
+    if stacked is None:
+        Y, U, lengths = _stack(recs, pad)
+        times = [r[2] for r in recs]
     else:
-        rates = tuple((jnp.asarray(e, jnp.int32), jnp.asarray(o, jnp.int32)) for e, o in rates)
-        fn = cached_jit((core, "scan", meas_static, keep_cross, keep_cov),
-                        lambda: partial(_scan_impl, core, meas_static, keep_cross, keep_cov))
-        outs = fn(filt.core_params, mnoises, rates, filt.core_state, jnp.asarray(y), jnp.asarray(u),
-                  tuple(args))
+        Y, U = stacked
+        lengths = [Y.shape[1]] * Y.shape[0]
+        times = [np.arange(Y.shape[1], dtype=float)] * Y.shape[0]
+    pl = _plan(filt, correct_every, measurements, Y.shape[2], U.shape[2])
+    fn = compiled_run(pl.core, pl.meas_static, False, keep_cov, pl.blocked,
+                      _axes(filt, measurements, args))
+    outs = fn(filt.core_params, pl.mnoises, pl.rates, filt.core_state, jnp.asarray(Y),
+              jnp.asarray(U), _all_args(filt, args))
     outs = [np.asarray(o) for o in outs]
-    xp, Pp, xc, Pc, yhat, ll, status, flags = outs[:8]
-    bad = np.flatnonzero(status != STATUS_OK)
-    if bad.size:
-        k = int(bad[0])
-        raise_status(int(status[k]), f" at sample {k} (time {t[k]:g})")
-    fit = None
-    if core.has_output and yhat.shape == y.shape:
-        ok = np.all(np.isfinite(y), axis=1)
-        if ok.sum() > 1:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                fit = fit_percent(y[ok], yhat[ok])
-    return FilterResult(
-        states=xc, covariances=Pc if keep_cov else None, predicted_states=xp,
-        predicted_covariances=Pp if keep_cov else None,
-        outputs=yhat if core.has_output else None, log_likelihood=float(ll.sum()),
-        fit_percent=fit, log_likelihoods=ll, corrected=flags.astype(bool), time=t,
-        cross_covariances=outs[8] if keep_cross else None,
-    )
+    fleet = getattr(filt, "n_units", None) is not None
+    return [_result(pl.core, [o[b, :n] for o in outs], Y[b, :n], times[b], keep_cov, False,
+                    f" in {'unit' if fleet else 'experiment'} {b}")
+            for b, n in enumerate(lengths)]
+
+
+_STORES = ("all", "states", "none")
+
+
+def _store_option(store: str | None, store_covariances: bool) -> str:
+    if store is None:
+        return "all" if store_covariances else "states"
+    if store not in _STORES:
+        raise ValueError(f"'store' must be one of {_STORES}; got {store!r}")
+    if not store_covariances and store == "all":
+        raise ValueError("store='all' keeps the covariances but store_covariances=False was "
+                         "passed: give only one of them (store='states' drops the covariances)")
+    return store
 
 
 def run_filter(
@@ -393,42 +350,62 @@ def run_filter(
     *,
     measurements: Any = None,
     args: tuple = (),
+    store: str | None = None,
     store_covariances: bool = True,
+    pad: bool = True,
+    chunk_size: int = 8192,
     check_ts: bool = True,
     check_names: bool = True,
-) -> FilterResult | list[FilterResult]:
+) -> FilterResult | FilterSummary | list[FilterResult] | list[FilterSummary]:
     """Run a filter over a whole record (compiled ``lax.scan``), multi-rate.
 
     At sample ``k``: correct with ``y(k)`` if ``k`` is a multiple of ``correct_every`` (skipped
     where the measurement has NaN), then predict to ``k+1`` with ``u(k)``. The run starts from the
     filter's current estimate (as the prediction for sample 0) and does not change the filter.
 
+    Several records (the experiments of one IOData, or the units of a filter fleet made by
+    :func:`nlid.estimator` from a list of forms) run as one ``vmap``-ed compiled computation.
+
     Args:
-        filt: an :class:`ExtendedKalmanFilter`, :class:`UnscentedKalmanFilter` or
-            :class:`ParticleFilter`.
+        filt: an :class:`ExtendedKalmanFilter`, :class:`UnscentedKalmanFilter`,
+            :class:`ParticleFilter` or :class:`FilterFleet`.
         data: an :class:`nlid.IOData` (several experiments give a list of results, each run
             from the filter's current estimate) or a ``(y, u)`` tuple of arrays (``u`` may be
-            ``None`` for a time series).
+            ``None`` for a time series). For a fleet: one record per unit, as a list of IOData
+            or ``(y, u)`` tuples, an IOData with one experiment per unit, or a ``(Y, U)`` tuple
+            of (units, N, ny) and (units, N, nu) arrays. With ``store="none"`` also an iterator
+            of ``(y, u)`` chunks (any lengths; ``(units, n, ny)`` chunks for a fleet), so that a
+            record that does not fit in memory can be filtered.
         correct_every: correction period ``M`` in samples (``M = 10``: the outputs are the 1- to
             10-step-ahead predictions).
         measurements: instead of the filter's own measurement function, a list of
             :class:`nlid.Measurement` objects, each with its own function, noise, columns and
             rate (``correct_every`` must then stay 1).
         args: extra arguments passed to every call of ``f`` and ``h`` (constant over the run).
-        store_covariances: keep the (N, nx, nx) covariance histories (default). ``False``
-            saves memory on long records; the covariance fields are then ``None``.
+        store: ``"all"`` (default: state and covariance histories), ``"states"`` (no
+            covariance histories: the covariance fields are ``None``) or ``"none"``: only a
+            :class:`FilterSummary` (fit, MSE, log-likelihood, last state and covariance),
+            computed over chunks of ``chunk_size`` samples so that the memory used does not
+            grow with the record length.
+        store_covariances: ``False`` is the older spelling of ``store="states"``.
+        pad: records of unequal lengths are padded with missing outputs to the longest (the
+            padded samples are dropped from the results); ``False`` refuses them.
+        chunk_size: samples per compiled chunk with ``store="none"`` (rounded up to a multiple
+            of every correction period).
         check_ts: for a filter made by :func:`nlid.estimator` and IOData, refuse data whose
             sample time differs from the model's (``False``: run anyway, "I know").
         check_names: likewise for data whose input or output names differ from the model's.
 
     Returns:
-        A :class:`FilterResult` (or a list of them, one per experiment).
+        A :class:`FilterResult` (or a list of them, one per experiment or unit); with
+        ``store="none"`` a :class:`FilterSummary` (or a list of them).
 
     Raises:
         ValueError: the data's sample time or channel names differ from the model's (see
-            ``check_ts``, ``check_names``), or the data do not fit the filter.
+            ``check_ts``, ``check_names``), the data do not fit the filter, records of unequal
+            lengths with ``pad=False``, or a fleet given a different number of records.
         NotPositiveDefiniteError: an innovation covariance was not positive definite (the
-            message names the first such sample).
+            message names the first such sample, and the experiment or unit).
         FilterDivergedError: the estimate became NaN/inf (names the first sample).
 
     Example:
@@ -442,10 +419,99 @@ def run_filter(
         >>> res.states.shape, bool(res.fit_percent[0] > 95)
         ((200, 1), True)
     """
-    check_data_against_form(filt, data, check_ts=check_ts, check_names=check_names)
-    recs = prepare_data(data, getattr(filt, "nu", None))
-    res = [_run_one(filt, y, u, t, correct_every, measurements, tuple(args), False,
-                    bool(store_covariances))
-           for y, u, t in recs]
-    return res[0] if len(res) == 1 and not (isinstance(data, IOData)
-                                            and data.n_experiments > 1) else res
+    store = _store_option(store, store_covariances)
+    keep_cov = store == "all"
+    fleet = getattr(filt, "n_units", None) is not None
+    args = tuple(args)
+    if store == "none" and is_chunk_iterator(data):
+        pl = _plan_for_stream(filt, correct_every, measurements)
+        return run_summary(pl, filt, iter(data), _axes(filt, measurements, args) if fleet
+                           else None, _all_args(filt, args), chunk_size, fleet)
+    if fleet:
+        recs, stacked = _fleet_records(filt, data)
+    else:
+        check_data_against_form(filt, data, check_ts=check_ts, check_names=check_names)
+        recs, stacked = prepare_data(data, getattr(filt, "nu", None)), None
+    single = (not fleet and len(recs) == 1
+              and not (isinstance(data, IOData) and data.n_experiments > 1))
+    if store == "none":
+        return _summaries(filt, recs, stacked, correct_every, measurements, args, chunk_size,
+                          single, pad)
+    if single:
+        return _run_one(filt, *recs[0], correct_every, measurements, args, False, keep_cov)
+    return _run_batch(filt, recs, correct_every, measurements, args, keep_cov, pad, stacked)
+
+
+def _plan_for_stream(filt: OnlineFilter, correct_every: int, measurements: Any) -> Any:
+    """The plan of a chunk stream, made once its first chunk shows the channel counts."""
+    def make(ny: int, nu: int) -> _Plan:
+        return _plan(filt, correct_every, measurements, ny, nu)
+
+    return make
+
+
+def _summaries(filt: OnlineFilter, recs: list, stacked: tuple | None, correct_every: int,
+               measurements: Any, args: tuple, chunk_size: int, single: bool, pad: bool
+               ) -> FilterSummary | list[FilterSummary]:
+    """``store="none"`` over in-memory records: chunked, records of equal length batched."""
+    fleet = getattr(filt, "n_units", None) is not None
+    make = _plan_for_stream(filt, correct_every, measurements)
+    if single:
+        y, u, _ = recs[0]
+        return run_summary(make, filt, iter([(y, u)]), None, args, chunk_size, False)
+    if stacked is not None:
+        Y, U = stacked
+        return run_summary(make, filt, iter([(Y, U)]), _axes(filt, measurements, args),
+                           _all_args(filt, args), chunk_size, fleet)
+    lengths = [r[0].shape[0] for r in recs]
+    if not pad and len(set(lengths)) > 1:
+        _stack(recs, pad)  # raises the unequal-lengths error
+    out: list[Any] = [None] * len(recs)
+    # Each group of equal lengths is one batched run, so that every record's final state is
+    # taken at its own last sample.
+    for n in sorted(set(lengths)):
+        idx = [i for i, k in enumerate(lengths) if k == n]
+        Y, U, _ = _stack([recs[i] for i in idx], True)
+        sub = filt.subset(idx) if fleet else filt
+        res = run_summary(make, sub, iter([(Y, U)]), _axes(sub, measurements, args),
+                          _all_args(sub, args), chunk_size, True, index=idx,
+                          label="unit" if fleet else "experiment")
+        for i, r in zip(idx, res, strict=True):
+            out[i] = r
+    return out
+
+
+def _fleet_records(fleet: Any, data: Any) -> tuple[list, tuple | None]:
+    """A fleet's data as per-unit records, or as stacked (units, N, ·) arrays when given so."""
+    n = fleet.n_units
+    if isinstance(data, tuple) and len(data) == 2 and np.ndim(data[0]) == 3:
+        Y = as_float_array(data[0], "data[0] (Y)")
+        U = (np.zeros(Y.shape[:2] + (0,)) if data[1] is None
+             else as_float_array(data[1], "data[1] (U)"))
+        if U.ndim == 2:
+            U = U[..., None]
+        if U.ndim != 3 or U.shape[:2] != Y.shape[:2]:
+            raise ValueError(f"'U' must have shape {Y.shape[:2]} + (nu,) like Y (units, N, ny); "
+                             f"got {U.shape}")
+        if not np.all(np.isfinite(U)):
+            raise ValueError("'U' must be finite (only outputs may be NaN = missing)")
+        if Y.shape[0] != n:
+            raise ValueError(f"'data' has records for {Y.shape[0]} units; the fleet has {n}")
+        return [], (Y, U)
+    if isinstance(data, IOData):
+        recs = prepare_data(data, fleet.nu)
+    elif isinstance(data, (list, tuple)):
+        recs = []
+        for i, d in enumerate(data):
+            r = prepare_data(d, fleet.nu)
+            if len(r) != 1:
+                raise ValueError(f"data[{i}] has {len(r)} experiments; give one record per unit")
+            recs += r
+    else:
+        raise TypeError("'data' for a fleet must be a list of per-unit records (IOData or "
+                        "(y, u) tuples), an IOData with one experiment per unit, or a (Y, U) "
+                        f"tuple of (units, N, ·) arrays; got {type(data).__name__}")
+    if len(recs) != n:
+        raise ValueError(f"'data' has {len(recs)} record(s); the fleet has {n} units (one "
+                         "record per unit)")
+    return recs, None

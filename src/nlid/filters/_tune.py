@@ -35,7 +35,8 @@ from ..core._statespace import StateSpaceForm
 from ._common import psd_factor
 from ._ekf import EKFParams
 from ._estimator import estimator
-from ._runner import _scan_impl, prepare_data
+from ._runner import prepare_data
+from ._scan import _scan_impl
 from ._spec import MeasNoise, StateNoise
 from ._ukf import UKFParams
 
