@@ -85,6 +85,8 @@ _LAZY: dict[str, tuple[str, ...]] = {
     "filters._measurement": ("Measurement",),
     "filters._particle": ("ParticleFilter",),
     "filters._runner": ("FilterResult", "run_filter"),
+    "filters._longrun": ("FilterSummary",),
+    "filters._fleet": ("FilterFleet",),
     "filters._smoother": ("SmootherResult", "rts_smooth"),
     "filters._tune": ("tune_noise",),
     "filters._export": ("export_filter",),
@@ -182,6 +184,8 @@ if TYPE_CHECKING:  # what type checkers and editors see; nothing of this runs
     from .filters._measurement import Measurement as Measurement
     from .filters._particle import ParticleFilter as ParticleFilter
     from .filters._runner import FilterResult as FilterResult
+    from .filters._longrun import FilterSummary as FilterSummary
+    from .filters._fleet import FilterFleet as FilterFleet
     from .filters._runner import run_filter as run_filter
     from .filters._smoother import SmootherResult as SmootherResult
     from .filters._smoother import rts_smooth as rts_smooth

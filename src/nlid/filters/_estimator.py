@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 from ..core._statespace import StateSpaceForm
+from ._fleet import FilterFleet, make_fleet
 from ._kalman import ExtendedKalmanFilter, UnscentedKalmanFilter
 from ._particle import ParticleFilter
 
@@ -18,12 +19,18 @@ _UNSET = object()
 
 def estimator(
     model: Any, kind: str = "ekf", **options: Any
-) -> ExtendedKalmanFilter | UnscentedKalmanFilter | ParticleFilter:
+) -> ExtendedKalmanFilter | UnscentedKalmanFilter | ParticleFilter | FilterFleet:
     """A state estimator for an identified model or a :class:`nlid.StateSpaceForm`.
 
     Args:
         model: a :class:`nlid.StateSpaceForm`, or any object with a ``state_space()`` method
-            returning one (every identified nlid model).
+            returning one (every identified nlid model). A list of them gives a
+            :class:`FilterFleet`: units of one structure (the same ``f``/``h`` program and
+            sizes) that differ in ``x0``, ``P0``, ``Q``, ``R``, ``S`` and in the arrays their
+            functions capture (identified parameters), run and stepped as one batched
+            computation. ``x0``, ``P0``, ``Q``, ``R``, ``S`` options may then be lists (one
+            value per unit); a particle fleet's ``key`` seed gives unit ``i`` the key
+            ``jax.random.fold_in(jax.random.PRNGKey(key), i)``.
         kind: ``"ekf"`` (:class:`ExtendedKalmanFilter`), ``"ukf"``
             (:class:`UnscentedKalmanFilter`) or ``"pf"`` (a Gaussian bootstrap
             :class:`ParticleFilter`, see :meth:`ParticleFilter.gaussian`).
@@ -35,7 +42,8 @@ def estimator(
     Raises:
         TypeError: ``model`` has no state-space form.
         ValueError: an unknown ``kind``, or ``x0`` of the wrong length (and the filter's own
-            checks of the options).
+            checks of the options); for a list, units of different structure (the message
+            names the first unit and what differs).
 
     Returns:
         The filter, initialised at ``x0`` with covariance ``P0``. Its attribute ``form`` holds
@@ -54,6 +62,10 @@ def estimator(
         >>> ekf.state.shape
         (1,)
     """
+    if isinstance(model, (list, tuple)):
+        if not isinstance(kind, str) or kind.lower() not in _KINDS:
+            raise ValueError(f"'kind' must be one of {_KINDS}; got {kind!r}")
+        return make_fleet(list(model), kind.lower(), **options)
     if isinstance(model, StateSpaceForm):
         ss = model
     elif callable(getattr(model, "state_space", None)):
