@@ -423,6 +423,120 @@ def floors(m: dict, f: Callable, y: np.ndarray, u: np.ndarray, repeats: int,
 # ---------------------------------------------------------------------------------------------
 
 
+
+# ---------------------------------------------------------------------------------------------
+# fleets: many units of the model, each with its own parameters, noise and record
+# ---------------------------------------------------------------------------------------------
+
+
+def fleet_models(m: dict, n_units: int, seed: int = 7) -> list[dict]:
+    """Units of the model with perturbed weights, noise and initial states (identified units)."""
+    rng = np.random.default_rng(seed)
+    units = []
+    for _ in range(n_units):
+        W1 = m["W1"] * (1 + 0.05 * rng.normal(size=m["W1"].shape))
+        units.append(dict(m, W1=W1, W2=-0.3 * W1[:, :NX].T,
+                          b=m["b"] + 0.01 * rng.normal(size=HIDDEN),
+                          Q=m["Q"] * rng.uniform(0.5, 2.0), R=m["R"] * rng.uniform(0.5, 2.0),
+                          x0=0.01 * rng.normal(size=NX)))
+    return units
+
+
+def simulate_fleet(units: list[dict], n: int, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """(units, n, 1) outputs and inputs, all units simulated together (vectorised)."""
+    rng = np.random.default_rng(seed)
+    B = len(units)
+    W1 = np.stack([d["W1"] for d in units])
+    W2 = np.stack([d["W2"] for d in units])
+    b = np.stack([d["b"] for d in units])
+    Lq = np.stack([np.linalg.cholesky(d["Q"]) for d in units])
+    r = np.sqrt(np.array([d["R"][0, 0] for d in units]))
+    U = np.sin(np.arange(n) * 0.01)[None, :, None] + 0.5 * rng.normal(size=(B, n, NU))
+    Y = np.empty((B, n, NY))
+    x = np.stack([d["x0"] for d in units])
+    for k in range(n):
+        Y[:, k, 0] = x[:, 0] + r * rng.normal(size=B)
+        z = np.einsum("bij,bj->bi", W1, np.concatenate([x, U[:, k]], axis=1)) + b
+        x = x + np.einsum("bij,bj->bi", W2, 1 / (1 + np.exp(-z))) \
+            + np.einsum("bij,bj->bi", Lq, rng.normal(size=(B, NX)))
+    return Y, U
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+
+
+def fleet_section(m: dict, opts: argparse.Namespace) -> None:
+    """Filter-steps/s of EKF, UKF and PF fleets against filterpy's loop (one filter at a time)."""
+    nb, n = opts.fleet_units, opts.fleet_samples
+    units = fleet_models(m, nb)
+    t0 = time.perf_counter()
+    Y, U = simulate_fleet(units, n)
+    print(f"\nfleet: {nb:,} units x {n:,} samples, correct every {EVERY}th "
+          f"(simulated in {time.perf_counter() - t0:.1f} s); peak RSS {_peak_rss_mb():.0f} MB")
+    forms = []
+    for d in units:
+        f, h = jax_functions(d)
+        forms.append(nlid.StateSpaceForm(f=f, h=h, nx=NX, nu=NU, Q=d["Q"], R=d["R"], x0=d["x0"],
+                                         P0=d["P0"]))
+    rows = []
+    nfp = opts.fleet_filterpy_units
+    for kind in ("ekf", "ukf"):
+        t0 = time.perf_counter()
+        fleet = nlid.estimator(forms, kind)
+        build = time.perf_counter() - t0
+        rss0 = _peak_rss_mb()
+        t0 = time.perf_counter()
+        nlid.run_filter(fleet, (Y, U), correct_every=EVERY, store="none")
+        first = time.perf_counter() - t0
+        tb, _ = best_time(lambda fleet=fleet: nlid.run_filter(fleet, (Y, U), correct_every=EVERY,
+                                                              store="none"), opts.repeats)
+        rss_none = _peak_rss_mb()
+        ts, _ = best_time(lambda fleet=fleet: nlid.run_filter(fleet, (Y, U), correct_every=EVERY,
+                                                              store="states"), 1)
+        rss_states = _peak_rss_mb()
+        # filterpy: one filter after another, on the first units (its cost is per unit).
+        t0 = time.perf_counter()
+        for i in range(nfp):
+            if kind == "ekf":
+                filterpy_ekf_run(units[i], Y[i], U[i], n)
+            else:
+                filterpy_ukf_run(units[i], Y[i], U[i], n, 1e-3)
+        tfp = (time.perf_counter() - t0) / nfp * nb  # extrapolated to the whole fleet
+        ours, theirs = nb * n / tb, nb * n / tfp
+        rows.append((f"{kind.upper()} fleet, store='none'", f"{ours:,.0f}", f"{theirs:,.0f}",
+                     f"{ours / theirs:.0f}x"))
+        rows.append((f"{kind.upper()} fleet, store='states'", f"{nb * n / ts:,.0f}", "",
+                     f"{tfp / ts:.0f}x"))
+        print(f"  {kind}: build {build:.1f} s, first run (compile) {first:.1f} s; peak RSS "
+              f"{rss0:.0f} MB before, {rss_none:.0f} MB after store='none', {rss_states:.0f} MB "
+              f"after store='states' (states + predictions: "
+              f"{2 * nb * n * NX * 8 / 1e6:,.0f} MB; store='all' would add "
+              f"{2 * nb * n * NX * NX * 8 / 1e9:.1f} GB of covariances)")
+    # PF fleet: a smaller fleet (the particle filter's cost is per particle).
+    npu, npn, npp = opts.fleet_pf_units, min(n, opts.fleet_pf_samples), opts.fleet_pf_particles
+    pfleet = nlid.estimator(forms[:npu], "pf", n_particles=npp, key=0)
+    Ys, Us = Y[:npu, :npn], U[:npu, :npn]
+    nlid.run_filter(pfleet, (Ys, Us), correct_every=EVERY, store="none")
+    tp, _ = best_time(lambda: nlid.run_filter(pfleet, (Ys, Us), correct_every=EVERY,
+                                              store="none"), opts.repeats)
+    one = nlid.estimator(forms[0], "pf", n_particles=npp, key=0)
+    nlid.run_filter(one, (Ys[0], Us[0]), correct_every=EVERY, store="none")
+    t1, _ = best_time(lambda: nlid.run_filter(one, (Ys[0], Us[0]), correct_every=EVERY,
+                                              store="none"), opts.repeats)
+    rows.append((f"PF fleet {npu} units x {npp} particles", f"{npu * npn / tp:,.0f}",
+                 f"{npn / t1:,.0f}", f"{npu * t1 / tp:.1f}x  (baseline: nlid's PF, one unit "
+                 f"at a time; {npu * npn * npp / tp / 1e6:.1f} M particle-steps/s)"))
+    w = [max(len(r[i]) for r in rows + [("", "nlid", "filterpy")]) for i in range(3)]
+    print(f"{'filter-steps/s':{w[0]}}  {'nlid':>{w[1]}}  {'filterpy':>{w[2]}}  ratio")
+    for r in rows:
+        print(f"{r[0]:{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]}")
+    print(f"filterpy: its loop over the first {nfp} unit(s), timed in this run and extrapolated "
+          f"per unit to {nb:,} units; PF fleet on {npn:,} samples.")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=5,
@@ -436,11 +550,23 @@ def main() -> None:
                     help="keep JAX's asynchronous CPU dispatch (default: synchronous, which "
                          "removes a thread hand-off per call and is what low-latency online "
                          "use should configure; it does not change the whole-record runs)")
+    ap.add_argument("--fleet-only", action="store_true", help="run only the fleet section")
+    ap.add_argument("--no-fleet", action="store_true", help="skip the fleet section")
+    ap.add_argument("--fleet-units", type=int, default=1000)
+    ap.add_argument("--fleet-samples", type=int, default=2000)
+    ap.add_argument("--fleet-filterpy-units", type=int, default=2,
+                    help="units run through filterpy (its time is extrapolated per unit)")
+    ap.add_argument("--fleet-pf-units", type=int, default=100)
+    ap.add_argument("--fleet-pf-samples", type=int, default=500)
+    ap.add_argument("--fleet-pf-particles", type=int, default=200)
     opts = ap.parse_args()
     if not opts.async_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
 
     m = make_model()
+    if opts.fleet_only:
+        fleet_section(m, opts)
+        return
     f, h = jax_functions(m)
     y, u = simulate(m, N_SAMPLES)
     data = (y, u)
@@ -578,6 +704,9 @@ def main() -> None:
         print("\nmeasured floors (the parts of each figure that no filter code can remove):")
         for r in fl:
             print(f"{r[0]:{w[0]}}  {r[1]:>{w[1]}}  {r[2]}")
+
+    if not opts.no_fleet:
+        fleet_section(m, opts)
 
 
 if __name__ == "__main__":

@@ -265,8 +265,7 @@ class FilterFleet:
     @property
     def states(self) -> np.ndarray:
         """The units' current estimates (n_units, nx)."""
-        return np.array(self._core.moments(self._st)[0]) if self.kind != "pf" \
-            else np.array(self._st.x)
+        return np.array(self._st.x if self.kind == "pf" else self._st[0])
 
     @property
     def covariances(self) -> np.ndarray:

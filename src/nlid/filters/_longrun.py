@@ -2,7 +2,8 @@
 
 ``run_filter(..., store="none")`` does not keep per-sample histories. The record is cut into
 chunks of a fixed number of samples (a multiple of every correction period, so that the rate
-pattern continues across chunk borders); one compiled ``lax.scan`` runs each chunk from the
+pattern continues across chunk borders; only the last period of the record stores its
+covariances, for the final one); one compiled ``lax.scan`` runs each chunk from the
 filter state the previous chunk ended in, and reduces it on the device to a few numbers
 (:class:`~nlid.filters._scan.ChunkStats`) that are merged on the host. Peak memory is then that
 of one chunk, whatever the record length, and the record itself may arrive as an iterator of
@@ -205,7 +206,15 @@ def run_summary(make_plan: Callable[[int, int], Any], filt: OnlineFilter, chunks
         yield (y0, u0)
         yield from chunks
 
-    for Yc, Uc, is_last in _rechunk(stream(), size, batched):
+    def pieces() -> Iterator[tuple[np.ndarray, np.ndarray, bool]]:
+        # The last chunk stores covariances (for the final one) only over its last period.
+        for Yc, Uc, is_last in _rechunk(stream(), size, batched):
+            cut = (Yc.shape[-2] - 1) // pl.period * pl.period if is_last else 0
+            if cut:
+                yield Yc[..., :cut, :], Uc[..., :cut, :], False
+            yield Yc[..., cut:, :], Uc[..., cut:, :], is_last
+
+    for Yc, Uc, is_last in pieces():
         fn = last if is_last else mid
         st, stats = fn(params, pl.mnoises, pl.rates, st, jnp.asarray(Yc), jnp.asarray(Uc), args)
         stats = jax.tree_util.tree_map(np.asarray, stats)
