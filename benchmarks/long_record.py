@@ -81,7 +81,8 @@ def _cli(lines: int) -> dict:
         path = Path(tmp) / "model.nlid"
         nlid.arx(nlid.IOData(y, u, 1.0), (2, 2, 1)).save(path)
         env = dict(os.environ)
-        proc = subprocess.Popen([sys.executable, "-m", "nlid", "filter", str(path), "-",
+        cli = "import sys; from nlid._cli import main; sys.exit(main(sys.argv[1:]))"
+        proc = subprocess.Popen([sys.executable, "-c", cli, "filter", str(path), "-",
                                  "--quiet", "-o", os.devnull], stdin=subprocess.PIPE, env=env,
                                 text=True)
         samples = []
@@ -99,7 +100,7 @@ def _cli(lines: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[1_000_000, 10_000_000])
     ap.add_argument("--chunk", type=int, default=8192)
     ap.add_argument("--cli-lines", type=int, default=200_000)
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
