@@ -152,3 +152,16 @@ def test_fleet_data_errors(fleet_case):
         nlid.run_filter(fleet, short, pad=False)
     res = nlid.run_filter(fleet, short)
     assert res[2].states.shape == (50, 2)
+
+
+def test_fleet_summaries_of_unequal_records(fleet_case):
+    forms, data = fleet_case
+    fleet = nlid.estimator(forms, "ekf")
+    short = [data[0], nlid.IOData(data[1].y[:50], data[1].u[:50], 1.0), data[2]]
+    full = nlid.run_filter(fleet, short, correct_every=2)
+    summ = nlid.run_filter(fleet, short, correct_every=2, store="none", chunk_size=16)
+    for r, s in zip(full, summ, strict=True):
+        assert s.n_samples == r.states.shape[0]
+        np.testing.assert_allclose(s.final_state, r.states[-1], atol=1e-12)
+        np.testing.assert_allclose(s.final_covariance, r.covariances[-1], atol=1e-12)
+        assert s.log_likelihood == pytest.approx(r.log_likelihood, abs=1e-9)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import nlid
-from nlid.filters import _common, _kalman, _particle, _protocols, _runner
+from nlid.filters import _common, _kalman, _particle, _protocols, _runner, _scan
 from nlid.filters._protocols import CorrectionInfo, FilterCore, OnlineFilter
 
 FILTERS_DIR = Path(_runner.__file__).parent
@@ -113,7 +113,7 @@ def test_noise_change_keeps_the_core(filt):
 def test_shared_helpers_live_in_common():
     assert _kalman.cached_jit is _common.cached_jit
     assert _particle.cached_jit is _common.cached_jit
-    assert _runner.cached_jit is _common.cached_jit and _runner.zero_info is _common.zero_info
+    assert _scan.cached_jit is _common.cached_jit and _scan.zero_info is _common.zero_info
     assert not hasattr(_kalman, "_JIT_CACHE")
 
 

@@ -210,7 +210,7 @@ class FilterFleet:
     """
 
     def __init__(self, units: list[Any], unit_args: tuple, forms: list[StateSpaceForm],
-                 nu: int) -> None:
+                 nu: int, state: Any = None) -> None:
         self._units = units
         self.unit_args = unit_args
         self.forms = forms
@@ -220,7 +220,8 @@ class FilterFleet:
         self._core = units[0].core
         self._params = _stack([u.core_params for u in units])
         self._mnoise = _stack([u.measurement_model(None)[1] for u in units])
-        self._st = _stack([u.core_state for u in units])
+        # The units' current states (stacked), unless a subset passes its own.
+        self._st = _stack([u.core_state for u in units]) if state is None else state
 
     # -- the OnlineFilter accessors the runner uses ----------------------------------------------
 
@@ -253,12 +254,10 @@ class FilterFleet:
     def subset(self, index: Sequence[int]) -> FilterFleet:
         """The fleet of the units ``index`` (same compiled code)."""
         idx = [int(i) for i in index]
-        sub = FilterFleet([self._units[i] for i in idx], (), [self.forms[i] for i in idx],
-                          self.nu)
         take = jnp.asarray(idx)
-        sub.unit_args = tuple(a[take] for a in self.unit_args)
-        sub._st = jax.tree_util.tree_map(lambda a: a[take], self._st)
-        return sub
+        return FilterFleet([self._units[i] for i in idx],
+                           tuple(a[take] for a in self.unit_args), [self.forms[i] for i in idx],
+                           self.nu, jax.tree_util.tree_map(lambda a: a[take], self._st))
 
     # -- online ------------------------------------------------------------------------------
 

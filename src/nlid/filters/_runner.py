@@ -473,7 +473,8 @@ def _summaries(filt: OnlineFilter, recs: list, stacked: tuple | None, correct_ev
         idx = [i for i, k in enumerate(lengths) if k == n]
         Y, U, _ = _stack([recs[i] for i in idx], True)
         sub = filt.subset(idx) if fleet else filt
-        res = run_summary(make, sub, iter([(Y, U)]), _axes(sub, measurements, args),
+        res = run_summary(_plan_for_stream(sub, correct_every, measurements), sub,
+                          iter([(Y, U)]), _axes(sub, measurements, args),
                           _all_args(sub, args), chunk_size, True, index=idx,
                           label="unit" if fleet else "experiment")
         for i, r in zip(idx, res, strict=True):
