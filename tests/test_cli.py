@@ -13,16 +13,26 @@ FIGURES = ["data", "narx_compare", "narx_scopes", "hw_compare", "hw_states", "hw
            "greybox_scopes"]
 
 
-def test_quick_demo_end_to_end(tmp_path, capsys):
+LABELS = {"narx": "Nonlinear ARX (wavelet network)", "hw": "Hammerstein-Wiener [7 7 1]",
+          "nss": "Neural state space (14 lagged states)", "greybox": "Grey box, predictor form"}
+
+
+# Two families in the default run (the report, the figures and the summary are built by the
+# same code for each); all four, as `nlid demo --quick` runs them, in the slow run.
+@pytest.mark.parametrize("models", [("narx", "hw"),
+                                    pytest.param(("narx", "hw", "nss", "greybox"),
+                                                 marks=pytest.mark.slow)])
+def test_quick_demo_end_to_end(tmp_path, capsys, models):
     out = tmp_path / "report"
-    assert main(["demo", "--out", str(out), "--quick"]) == 0
+    assert main(["demo", "--out", str(out), "--quick", "--models", ",".join(models)]) == 0
     html = (out / "index.html").read_text(encoding="utf-8")
-    for name in FIGURES:  # every figure the report promises, written and linked
+    names = [n for n in FIGURES if n == "data" or n.split("_")[0] in models]
+    for name in names:  # every figure the report promises, written and linked
         assert (out / f"{name}.png").stat().st_size > 10_000, name
         assert f'src="{name}.png"' in html, name
     assert "<h2>Summary</h2>" in html
-    for label in ["Nonlinear ARX", "Hammerstein-Wiener", "Neural state space", "Grey box"]:
-        assert label in html
+    for key in models:
+        assert LABELS[key].split(" (")[0].split(" [")[0].split(",")[0] in html
     printed = capsys.readouterr().out
     assert "estimation data" in printed and "validation data" in printed
     assert "Sample time: 0.005 seconds" in printed
@@ -33,10 +43,8 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     cells = [c.strip() for c in lines[head].split("|")]
     assert cells[:4] == ["model", "est. fit", "val. sim", "val. 10-step"] and len(cells) == 11
     assert set(lines[head + 1].strip()) <= {"-", "+"}
-    rows = lines[head + 2:head + 6]
-    assert [r.split("|")[0].strip() for r in rows] == [
-        "Nonlinear ARX (wavelet network)", "Hammerstein-Wiener [7 7 1]",
-        "Neural state space (14 lagged states)", "Grey box, predictor form"]
+    rows = lines[head + 2:head + 2 + len(models)]
+    assert [r.split("|")[0].strip() for r in rows] == [LABELS[k] for k in models]
     assert {len(r) for r in rows} == {len(lines[head])}  # aligned columns
 
 
