@@ -75,6 +75,7 @@ def test_console_script_module_runs():
     assert out.stdout.startswith("nlid ")
 
 
+@pytest.mark.slow
 def test_demo_on_user_data(tmp_path, shared_data, capsys, monkeypatch):
     csv = shared_data / "cascaded_tanks" / "dataBenchmark.csv"
     out = tmp_path / "tanks"

@@ -42,6 +42,7 @@ def test_narx_default_runs_to_the_end(narx_form, halves, kind):
     assert np.all(np.isfinite(res.outputs))
 
 
+@pytest.mark.slow
 def test_narx_tuned_noise_beats_simulation(narx_form, narx_model, halves):
     """Tuned on the estimation half, checked on the other: the EKF's 10-step fit stays at the
     form's own (which starts from the state prior) and far above the free-run simulation."""

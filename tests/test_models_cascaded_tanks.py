@@ -75,6 +75,7 @@ def test_bad_arguments():
         cascaded_tanks(nlid.IOData(np.ones(10), -np.ones(10), Ts=4.0))
 
 
+@pytest.mark.slow
 def test_multi_start_recovers_a_known_tank_system():
     # Simulated data from known values (upper weir active at the input peaks); the multi-start
     # picks the lowest training cost and reaches the noise level (about 20 s).

@@ -138,6 +138,7 @@ def test_training_reduces_loss_and_sets_results(small):
                                rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_minibatches_are_seeded(small):
     d, m0 = small
     kw = dict(epochs=5, learning_rate=0.01, window=15, batch_size=3, progress=False)
@@ -166,6 +167,7 @@ def test_early_stopping_keeps_best_weights(small):
                                rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_weight_decay_shrinks_weights(small):
     d, m0 = small
     kw = dict(epochs=30, learning_rate=0.02, window=15, loss="mse")

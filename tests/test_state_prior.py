@@ -29,7 +29,7 @@ def model():
 def test_prior_is_mean_and_covariance_of_the_states(model):
     """Closed form: the pooled mean and covariance of the simulated states on the record."""
     est = _record()
-    _, xs = model.simulate(est, x0="estimate", return_states=True)
+    _, xs = model.simulate(est, x0=model.initial_states[0], return_states=True)
     X = np.asarray(xs[0])
     mean, cov = model.state_prior
     np.testing.assert_allclose(mean, X.mean(axis=0), rtol=1e-10, atol=1e-12)

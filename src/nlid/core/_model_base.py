@@ -254,14 +254,15 @@ class IdentifiedModel(abc.ABC):
                 raise ValueError(f"'x0' must have shape ({self.nx},); got {np.shape(x0)}")
         return [x0a] * n_exp
 
-    def record_state_prior(self, data: IOData, x0: Any = "estimate") -> None:
+    def record_state_prior(self, data: IOData, x0: Any = None) -> None:
         """Set :attr:`state_prior` from the states along ``data`` (the estimation data).
 
         A filter started on a new record knows nothing of that record's initial state but
         where the system usually is: the prior of the state at the first sample is the spread
-        of the states over typical operation. The states are those of the model's free run
-        from its estimated initial state on each experiment (the states the model's
-        state-space form uses), pooled over all samples; their mean becomes the default ``x0``
+        of the states over typical operation. The states are those of the model's free run on
+        each experiment (the states the model's state-space form uses), from the initial state
+        the estimator found, or from rest, pooled over all samples (a start from rest widens
+        the spread a little, the safe side for a prior); their mean becomes the default ``x0``
         and their covariance, with eigenvalues floored at 1e-9 of the largest so that it is
         positive definite, the default ``P0`` of :meth:`state_space`. A small default ``P0``
         (the identity, MATLAB's) is narrower than the motion of most machines: the filter then
@@ -269,8 +270,9 @@ class IdentifiedModel(abc.ABC):
 
         Args:
             data: the estimation data.
-            x0: the initial states of the free run (``simulate``'s ``x0``; default
-                ``"estimate"``, a model that has estimated its own passes None).
+            x0: the initial state of the free run (``simulate``'s ``x0``; default None, the
+                model's own start). Estimating one here (``"estimate"``) would cost a compiled
+                search per fit for a statistic that hardly depends on it.
 
         Example:
             >>> m.record_state_prior(est)                  # doctest: +SKIP

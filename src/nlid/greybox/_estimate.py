@@ -378,7 +378,7 @@ def _estimated_model(model: GreyBox, data: IOData, res: Any, theta: np.ndarray,
         new.covariance = cov
     new.report = report
     # The states along the record from the initial states just estimated.
-    new.record_state_prior(data, x0=None)
+    new.record_state_prior(data)
     return new
 
 

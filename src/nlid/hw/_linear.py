@@ -822,7 +822,8 @@ def oe(data: IOData, orders: Sequence[Any], *, integrator: bool = False, search:
                       init=init, initial_state=initial_state, progress=progress, name=name)
     review_estimate(m.report, data.ys, yhats, hint=_OE_HINT,
                     findings=unstable_poles(m._F, integrator, "F"))
-    m.record_state_prior(data)
+    # from the estimated initial state (one record; several share no single x0)
+    m.record_state_prior(data, x0=m.initial_states[0] if data.n_experiments == 1 else None)
     return m
 
 

@@ -691,7 +691,8 @@ def nlhw(data: IOData, orders: Sequence[Any],
         m.process_noise_variance = m.estimate_process_noise(data)
     report.elapsed_s = time.perf_counter() - t0
     m.report = report
-    m.record_state_prior(data)
+    # from the estimated initial state (one record; several share no single x0)
+    m.record_state_prior(data, x0=m.initial_states[0] if data.n_experiments == 1 else None)
     return m
 
 

@@ -413,7 +413,7 @@ def nlssest(
     dx = np.concatenate([a - b[:, :nx] for a, b in zip(xs, train_data.ys, strict=True)])
     dx = dx[np.all(np.isfinite(dx), axis=1)]
     trained.process_noise = np.atleast_2d(np.cov(dx, rowvar=False)) if len(dx) > 1 else None
-    trained.record_state_prior(train_data)
+    trained.record_state_prior(train_data, x0="measured")
     return trained
 
 
