@@ -83,6 +83,7 @@ def test_recovery_from_perturbed_start(data):
     assert np.isnan(std["J"])  # fixed
 
 
+@pytest.mark.slow
 def test_recovery_from_minus_30_percent_on_all(data):
     # A second start (benchmarks/greybox.py prints more; starts with a heavy gear, ag > 1.05x,
     # end in a local minimum where the arm decouples, see the docs).
@@ -106,6 +107,7 @@ def test_recovery_full_rate(data):
     assert abs(float(m.parameter_values["kg3"])) < 0.2
 
 
+@pytest.mark.slow
 def test_predictor_form_improves_one_step_fit(data):
     # The MathWorks example's situation: an output-error model with a systematic error (here the
     # zero-order hold of the decimated torque), then the predictor form with λ = 0.1 towards that
