@@ -148,9 +148,11 @@ def _two_state_data(n, seed):
     return y, u
 
 
-def test_singular_recipe_tuned_by_differences_for_the_ukf():
-    """A rank-1 recipe Q (as K Λ Kᵀ): the square-root UKF's JAX derivative is not finite there,
-    so the tuner differentiates numerically and still reaches the EKF's optimum."""
+def test_singular_recipe_tuned_for_the_ukf():
+    """A rank-1 recipe Q (as K Λ Kᵀ) tuned through the square-root UKF reaches the EKF's optimum.
+
+    (On this small system the UKF's JAX derivative stays finite; the central-difference fallback
+    for where it is not is met on the nonlinear ARX form of the real robot-arm record.)"""
     y, u = _two_state_data(3000, 5)
     form = _two_state_form(np.diag([1.0, 0.0]))
     ekf, ie = nlid.tune_noise(form, (y, u), "ekf", "scalar", return_info=True)
