@@ -197,3 +197,63 @@ def test_nlssest_multistart_by_held_out_experiment_and_bad_input():
     with pytest.raises(ValueError, match="not combined with n_starts"):
         nlid.nlssest(d, m0, n_starts=2, key=0, patience=3, validate_last_experiment=True,
                      progress=False)
+
+
+# --------------------------------------------------------------------------- Hammerstein-Wiener
+def _hw_data():
+    from scipy.signal import lfilter
+
+    u = np.random.default_rng(1).uniform(-2, 2, 250)
+    y = np.tanh(lfilter([0, 0.6], [1, -0.4], np.clip(u, -1, 1))) \
+        + 0.01 * np.random.default_rng(2).standard_normal(250)
+    return nlid.IOData(y, u, 0.1)
+
+
+def test_nlhw_multistart_chooses_lowest_cost_and_reproduces():
+    d = _hw_data()
+    kw = dict(max_iter=4, progress=False, estimate_process_noise=False,
+              breakpoint_starts=("range",))
+    args = (d, (1, 1, 1), nlid.PiecewiseLinear(4), nlid.PiecewiseLinear(4))
+    one = nlid.nlhw(*args, **kw)
+    m = nlid.nlhw(*args, n_starts=2, key=0, **kw)
+    costs = [r.training_cost for r in m.report.starts]
+    assert m.report.best_start == int(np.argmin(costs))
+    np.testing.assert_allclose(m.report.starts[0].fit_percent, one.report.fit_percent,
+                               rtol=1e-12)  # start 0 is the single fit
+    assert len(set(costs)) == 2  # the random break points differ
+    # the same key with a validation record: the same searches, chosen by validation cost
+    mv = nlid.nlhw(*args, n_starts=2, key=0, validation=d[150:], **kw)
+    assert [r.training_cost for r in mv.report.starts] == costs
+    vals = [r.validation_cost for r in mv.report.starts]
+    assert all(v is not None and v > 0 for v in vals)
+    assert mv.report.best_start == int(np.argmin(vals))
+
+
+def test_nlhw_random_start_break_points():
+    import jax
+
+    from nlid.hw._model import _random_start
+
+    s = np.random.default_rng(0).standard_normal(500)
+    pw = _random_start(nlid.PiecewiseLinear(6), s, jax.random.PRNGKey(0), "range")
+    xb, yb = pw.breakpoints
+    assert xb[0] == s.min() and xb[-1] == s.max() and np.all(np.diff(xb) > 0)
+    np.testing.assert_array_equal(xb, yb)  # through the identity
+    # a signal on two levels: equal quantiles fall back to fractions of the range
+    two = np.repeat([0.0, 1.0], 50)
+    xb2 = _random_start(nlid.PiecewiseLinear(6), two, jax.random.PRNGKey(1), "range").breakpoints[0]
+    assert xb2[0] == 0.0 and xb2[-1] == 1.0 and np.all(np.diff(xb2) > 0)
+    # a given map is kept
+    given = nlid.PiecewiseLinear(breakpoints=[[0.0, 1.0], [0.0, 2.0]])
+    assert _random_start(given, s, jax.random.PRNGKey(0), "range") is given
+
+
+def test_nlhw_multistart_bad_input():
+    d = _hw_data()
+    with pytest.raises(ValueError, match="pass key="):
+        nlid.nlhw(d, (1, 1, 1), n_starts=2, progress=False)
+    with pytest.raises(ValueError, match="neither nonlinearity is an uninitialised"):
+        nlid.nlhw(d, (1, 1, 1), nlid.Saturation((-1, 1)), nlid.UnitGain(), n_starts=2, key=0,
+                  progress=False)
+    with pytest.raises(TypeError, match="'validation' must be IOData"):
+        nlid.nlhw(d, (1, 1, 1), n_starts=2, key=0, validation=np.zeros(3), progress=False)

@@ -74,8 +74,9 @@ from ..core._model_base import (
     renamed_keywords,
     restore_model_meta,
 )
+from ..core._multistart import check_n_starts, run_in_turn, start_keys, validation_cost
 from ..core._optim import least_squares
-from ..core._report import build_report
+from ..core._report import StartRecord, build_report
 from ..core._serialize import pack, register, unpack
 from ..core._statespace import StateSpaceForm
 from ..data._data import IOData
@@ -514,7 +515,8 @@ def nlhw(data: IOData, orders: Sequence[Any],
          output_nl: StaticNonlinearity | None = None, *, max_iter: int = 20,
          search: str = "lm", integrator: bool = False, initial_state: str = "zero",
          estimate_process_noise: bool = True,
-         breakpoint_starts: Sequence[str] = ("range", "quantile"), progress: bool = True,
+         breakpoint_starts: Sequence[str] = ("range", "quantile"), n_starts: int = 1,
+         key: Any = None, validation: IOData | None = None, progress: bool = True,
          name: str = "") -> HammersteinWiener:
     """Estimate a Hammerstein-Wiener model (MATLAB's ``nlhw(data, [nb nf nk], InNL, OutNL)``).
 
@@ -546,6 +548,18 @@ def nlhw(data: IOData, orders: Sequence[Any],
             lowest training cost wins; ``model.report.termination`` names it and lists the
             cost of every start. One start (e.g. ``("range",)``) takes the time of one
             search; with given or other nonlinearities only the first entry is used.
+        n_starts: number of starts of the joint search, run in turn (default 1). Start 0 is
+            the usual one (every ``breakpoint_starts`` placement, the best kept); starts 1, 2,
+            ... draw, from ``key``, the inner break points of every uninitialised
+            :class:`nlid.PiecewiseLinear` at random quantiles of its signal (u, or the linear
+            block's output z) and the weights of every uninitialised network nonlinearity;
+            given maps keep their values. The OE start of the linear block is shared. The
+            start with the lowest training cost wins (the lowest validation cost with
+            ``validation``); ``report.starts`` lists each start's cost and fit and
+            ``report.best_start`` the winner.
+        key: int seed or jax PRNG key of the random starts (required when ``n_starts > 1``).
+        validation: IOData on which every start's model is simulated (from its own initial
+            state) to choose among the starts; only used when ``n_starts > 1``.
         progress: show progress bars.
         name: model name.
 
@@ -554,7 +568,8 @@ def nlhw(data: IOData, orders: Sequence[Any],
 
     Raises:
         ValueError: more than one input, invalid orders or options, an unknown break-point
-            placement, or fewer samples than parameters.
+            placement, fewer samples than parameters, or ``n_starts > 1`` without ``key`` or
+            without a nonlinearity that random starts can vary.
         TypeError: a non-bool ``integrator`` or a nonlinearity of the wrong type.
         EstimationError: a given nonlinearity is non-finite on the data from its start values,
             or the simulation from the start overflows (the message names the first sample).
@@ -591,6 +606,14 @@ def nlhw(data: IOData, orders: Sequence[Any],
         raise TypeError(f"'integrator' must be True or False; got {integrator!r}")
     if initial_state not in ("zero", "estimate"):
         raise ValueError(f"'initial_state' must be 'zero' or 'estimate'; got {initial_state!r}")
+
+    n_starts = check_n_starts(n_starts, key)
+    if validation is not None:
+        validation = _check_io(validation, "validation")
+    if n_starts > 1 and not (_random_capable(fin) or _random_capable(fout)):
+        raise ValueError(f"n_starts={n_starts} draws random break points or network weights, but "
+                         "neither nonlinearity is an uninitialised PiecewiseLinear or network: "
+                         "every start would be the same")
 
     # Break-point placements to start from: only uninitialised piecewise-linear maps have a
     # placement to choose; anything else is one start.
@@ -638,31 +661,68 @@ def nlhw(data: IOData, orders: Sequence[Any],
     y_all = jnp.asarray(np.concatenate([y[:, 0] for y in data.ys]))
     z_all = jnp.asarray(np.concatenate(zs0))
 
-    # 2.-3. per start: output nonlinearity fitted alone, then the joint search. The lowest
-    #    training cost wins (the joint search ends in the basin its start lies in; on a record
-    #    whose output dwells on plateaus the placements end in different basins).
-    fin_arg, fout_arg = fin, fout
-    best: tuple[Any, ...] | None = None
-    tried: list[tuple[str, float]] = []
-    for placement in placements:
-        fin = _initialized(fin_arg, u_all, placement)
-        fout = _initialized(fout_arg, np.asarray(z_all), placement)
-        if isinstance(fout, NetworkNonlinearity) and not output_given:
-            fout = fout.initialized(np.asarray(z_all), target=np.asarray(y_all))  # own LS fit
-        fout = _fit_output_alone(fout, z_all, y_all)
-        out = _joint_search(data, fin, fout, b0, f0, x00, nb, nk, integrator, initial_state,
-                            search, max_iter, progress)
-        tried.append((placement, float(out[-1].cost)))
-        if best is None or out[-1].cost < best[-1].cost:
-            best = out
-    assert best is not None
+    # 2.-3. per start: output nonlinearity fitted alone, then the joint search. Start 0 runs
+    #    every placement and keeps the lowest training cost (the joint search ends in the basin
+    #    its start lies in; on a record whose output dwells on plateaus the placements end in
+    #    different basins); starts 1, 2, ... draw their break points or network weights.
+    rkeys = start_keys(key, n_starts)
+
+    def search_from(fin_s: StaticNonlinearity, fout_s: StaticNonlinearity) -> tuple[Any, ...]:
+        if isinstance(fout_s, NetworkNonlinearity) and not output_given:
+            fout_s = fout_s.initialized(np.asarray(z_all), target=np.asarray(y_all))  # own LS
+        fout_s = _fit_output_alone(fout_s, z_all, y_all)
+        return _joint_search(data, fin_s, fout_s, b0, f0, x00, nb, nk, integrator,
+                             initial_state, search, max_iter, progress)
+
+    def one(i: int) -> tuple[HammersteinWiener, StartRecord]:
+        tried: list[tuple[str, float]] = []
+        if i == 0:
+            best: tuple[Any, ...] | None = None
+            for placement in placements:
+                out = search_from(_initialized(fin, u_all, placement),
+                                  _initialized(fout, np.asarray(z_all), placement))
+                tried.append((placement, float(out[-1].cost)))
+                if best is None or out[-1].cost < best[-1].cost:
+                    best = out
+            assert best is not None
+            won = min(tried, key=lambda t: t[1])[0]
+        else:
+            k_in, k_out = jax.random.split(rkeys[i - 1])
+            best = search_from(
+                _random_start(fin, u_all, k_in, placements[0]),
+                _random_start(fout, np.asarray(z_all), k_out, placements[0],
+                              target=None if output_given else np.asarray(y_all)))
+            won = "random"
+        m = _assemble(data, best, won, tried, lin0.nx, nb, nk, integrator, initial_state,
+                      search, name)
+        v = None if validation is None else validation_cost(m, validation)[0]
+        return m, StartRecord(i, float(best[-1].cost), v,
+                              tuple(float(f) for f in m.report.fit_percent))
+
+    if n_starts == 1:
+        m = one(0)[0]
+    else:
+        m, records, pos = run_in_turn(one, n_starts)
+        m.report.starts, m.report.best_start = records, records[pos].index
+    if estimate_process_noise:
+        m.process_noise_variance = m.estimate_process_noise(data)
+    m.report.elapsed_s = time.perf_counter() - t0
+    # from the estimated initial state (one record; several share no single x0)
+    m.record_state_prior(data, x0=m.initial_states[0] if data.n_experiments == 1 else None)
+    return m
+
+
+def _assemble(data: IOData, best: tuple[Any, ...], won: str, tried: list[tuple[str, float]],
+              nxl: int, nb: np.ndarray, nk: np.ndarray, integrator: bool, initial_state: str,
+              search: str, name: str) -> HammersteinWiener:
+    """The model and its report from one start's joint search (see ``_joint_search``)."""
     fin, fout, full0, fixed, free, chain, res = best
-    won = min(tried, key=lambda t: t[1])[0]
     n_in = fin.n_params
-    n_head = n_in + n_lin + fout.n_params
-    nxl = lin0.nx
-    ne = data.n_experiments
     nkv, nbv = int(nk[0]), int(nb[0])
+    n_lin = int(full0.size - n_in - fout.n_params
+                - (data.n_experiments * nxl if initial_state == "estimate" else 0))
+    n_head = n_in + n_lin + fout.n_params
+    ne = data.n_experiments
     us = [jnp.asarray(u[:, 0]) for u in data.us]
     full = full0.copy()
     full[free] = res.theta
@@ -687,13 +747,42 @@ def nlhw(data: IOData, orders: Sequence[Any],
     m.initial_states = (full[n_head:].reshape(ne, nxl) if initial_state == "estimate"
                         else np.zeros((ne, nxl)))
     m.gauge_fixed = fixed  # which entries of [f params, b, f, h params] were held
-    if estimate_process_noise:
-        m.process_noise_variance = m.estimate_process_noise(data)
-    report.elapsed_s = time.perf_counter() - t0
     m.report = report
-    # from the estimated initial state (one record; several share no single x0)
-    m.record_state_prior(data, x0=m.initial_states[0] if data.n_experiments == 1 else None)
     return m
+
+
+def _random_start(nl: StaticNonlinearity, signal: np.ndarray, key: jax.Array,
+                  placement: str, target: np.ndarray | None = None) -> StaticNonlinearity:
+    """A random start of one map (see ``nlhw(n_starts=)``); given maps are kept.
+
+    An uninitialised :class:`nlid.PiecewiseLinear` gets its inner break points at random
+    quantiles of ``signal`` (the extreme ones stay at its minimum and maximum), through the
+    identity; an uninitialised network is initialised with weights drawn from ``key`` (fitted
+    to ``target`` when given, else to the identity); any other map starts as in start 0.
+    """
+    if isinstance(nl, PiecewiseLinear) and not nl.is_initialized:
+        n = nl.n_breakpoints
+        p = np.sort(np.asarray(jax.random.uniform(key, (n - 2,))))
+        grid = np.concatenate([[0.0], p, [1.0]])
+        xb = np.quantile(signal, grid)
+        lo, hi = float(signal.min()), float(signal.max())
+        if not np.all(np.diff(xb) > 1e-6 * max(hi - lo, 1e-12)):
+            # A signal that dwells on a level gives equal quantiles: the same fractions of its
+            # range instead, strictly increasing (a constant signal: a unit interval around it).
+            lo, hi = (lo, hi) if hi > lo else (lo - 0.5, hi + 0.5)
+            xb = lo + grid * (hi - lo)
+        return PiecewiseLinear(breakpoints=np.stack([xb, xb]))
+    if isinstance(nl, NetworkNonlinearity) and not nl.is_initialized:
+        net = NetworkNonlinearity(nl.fcn, key=key)
+        return net.initialized(signal) if target is None else net.initialized(signal,
+                                                                              target=target)
+    return _initialized(nl, signal, placement)
+
+
+def _random_capable(nl: StaticNonlinearity) -> bool:
+    """Whether ``nlhw`` draws random starts of ``nl`` (uninitialised PWL or network)."""
+    return (isinstance(nl, (PiecewiseLinear, NetworkNonlinearity))
+            and not nl.is_initialized)
 
 
 def _joint_search(data: IOData, fin: StaticNonlinearity, fout: StaticNonlinearity,
