@@ -199,10 +199,12 @@ def filter_forms(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, A
 
     def form(d: nlid.IOData) -> Any:
         # The example's filter transition (Euler steps of Ts/100; the gain held over a sample),
-        # started at rest at the record's first speed; P0 is the model's state prior.
+        # started at rest at the record's first speed; P0 is the model's state prior. The
+        # torque ramps linearly between samples (the form's default for a band-limited model),
+        # from the record's first sample.
         y0 = float(d.y[0, 0])
         return pm.state_space(method="euler", substeps=100, gain_sampling="euler",
-                              x0=[0.0, 0.0, y0, y0, y0])
+                              x0=[0.0, 0.0, y0, y0, y0], u0=d.u[0])
 
     return {"train": (form(est), est), "test": (form(val), val), "out": 0,
             "sim": float(nlid.compare(val, nlgr).fits[nlgr.name or "model1"][0, 0])}

@@ -275,6 +275,46 @@ def test_state_space_transition_matches_simulation(steps):
         make_first_order().state_space(Ts=0.05, Q=1.0)
 
 
+def test_first_order_hold_form_matches_closed_form_and_filters_as_simulation(steps):
+    # A model that holds its input "foh" gets the delayed-state form by default:
+    # z(k) = [x(k-1); u(k-1)], f(z, u) = [x(k); u], h(z, u) = x(k).
+    m = make_first_order(input_hold="foh", solver="rk4", substeps=10, noise_variance=0.01)
+    ss = m.state_space(Ts=0.05, Q=np.eye(1) * 1e-4, u0=[0.2])
+    assert ss.nx == 2 and ss.state_names == ["x1", "u1 (previous sample)"]
+    np.testing.assert_array_equal(ss.x0, [0.0, 0.2])  # the model's x0, then u0
+    np.testing.assert_array_equal(ss.Q, [[1e-4, 0.0], [0.0, 0.0]])
+    # closed form of dx/dt = -a x + b u(t), u ramping from u0 to u1 over T
+    T, x0, u0, u1 = 0.05, 0.5, -1.0, 2.0
+    E = np.exp(-A_ * T)
+    exact = E * x0 + B_ * (u0 * (1 - E) / A_ + (u1 - u0) / T * (E - 1 + A_ * T) / A_ ** 2)
+    z1 = np.asarray(ss.f(jnp.array([x0, u0]), jnp.array([u1])))
+    np.testing.assert_allclose(z1, [exact, u1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(ss.h(jnp.array([x0, u0]), jnp.array([u1]))), [exact],
+                               rtol=0, atol=1e-9)
+    # A filter with (almost) no process noise predicts the exact foh response. Its x0 is the
+    # state one sample before the record, the input then u0: here at rest, u0 = u(0).
+    ext = np.concatenate([steps[:1], steps])
+    y = exact_first_order(ext, T, hold="foh")[1:, None]
+    d = nlid.IOData(y, steps, T)
+    ssf = m.state_space(Ts=T, Q=np.eye(1) * 1e-14, u0=steps[0], P0=np.eye(1) * 1e-14)
+    res = nlid.run_filter(nlid.estimator(ssf, "ekf"), d, correct_every=10)
+    np.testing.assert_allclose(np.asarray(res.outputs)[:, 0], y[:, 0], rtol=0, atol=1e-6)
+    zoh = exact_first_order(steps, T)  # the zero-order hold's response differs visibly
+    assert np.max(np.abs(zoh - y[:, 0])) > 0.05
+    # zero-order hold on request: the model's states, the input held
+    assert m.state_space(Ts=T, Q=1e-4, input_hold="zoh").nx == 1
+    with pytest.raises(ValueError, match="'input_hold' must be"):
+        m.state_space(Ts=T, Q=1e-4, input_hold="cubic")
+    with pytest.raises(ValueError, match="only used with input_hold='foh'"):
+        m.state_space(Ts=T, Q=1e-4, input_hold="zoh", u0=[1.0])
+    with pytest.raises(ValueError, match="'u0' must hold 1"):
+        m.state_space(Ts=T, Q=1e-4, u0=[1.0, 2.0])
+    with pytest.raises(ValueError, match="'x0' must have 1 .* or 2 entries"):
+        m.state_space(Ts=T, Q=1e-4, x0=[1.0, 2.0, 3.0])
+    # a zero-order-hold model keeps its own states
+    assert make_first_order(noise_variance=0.01).state_space(Ts=T, Q=1e-4).nx == 1
+
+
 def test_predictor_form_one_and_k_step():
     base = make_first_order(solver="rk4", substeps=5)
     pm = nlid.predictor_form(base, K=[2.0], measured_interpolation="previous")

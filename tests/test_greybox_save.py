@@ -288,6 +288,7 @@ for key, item in spec.items():
         res.append({"f": mod.state_fcn(x, u).tolist(), "h": mod.measurement_fcn(x, u).tolist(),
                     "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": D.tolist()})
     out[key] = {"res": res, "NX": mod.NX, "TS": mod.TS, "METHOD": mod.METHOD,
+                "INPUT_HOLD": mod.INPUT_HOLD,
                 "N_SUBSTEPS": mod.N_SUBSTEPS, "PARAMETER_NAMES": list(mod.PARAMETER_NAMES),
                 "Q": None if mod.PROCESS_NOISE is None else mod.PROCESS_NOISE.tolist(),
                 "R": None if mod.MEASUREMENT_NOISE is None else mod.MEASUREMENT_NOISE.tolist()}
@@ -318,8 +319,13 @@ def test_export_python_matches_jax_without_jax(tmp_path):
                         Ts=0.5, args=[np.float64(0.3)])
     cases = {
         # name: (model, export keywords, state_space keywords, point scale)
+        # the robot arm holds its input band-limited: a first-order-hold form by default
         "robot": (ra, {"method": "rk4", "substeps": 20, "Ts": 0.01},
                   {"method": "rk4", "substeps": 20, "Ts": 0.01}, 1.0),
+        "robot_euler_foh": (ra, {"method": "euler", "substeps": 7, "Ts": 0.01, "u0": [0.3]},
+                            {"method": "euler", "substeps": 7, "Ts": 0.01, "u0": [0.3]}, 1.0),
+        "robot_zoh": (ra, {"method": "rk4", "substeps": 20, "Ts": 0.01, "input_hold": "zoh"},
+                      {"method": "rk4", "substeps": 20, "Ts": 0.01, "input_hold": "zoh"}, 1.0),
         "tanks": (cascaded_tanks(), {"method": "rk4", "substeps": 10, "Ts": 4.0},
                   {"method": "rk4", "substeps": 10, "Ts": 4.0, "Q": np.eye(2),
                    "R": np.eye(1)}, 4.0),
@@ -334,11 +340,12 @@ def test_export_python_matches_jax_without_jax(tmp_path):
     for i, (key, (m, ekw, skw, scale)) in enumerate(cases.items()):
         path = m.export_python(tmp_path / f"gb_{key}.py", weights="npz" if i % 2 else "embed",
                                **ekw)
-        points = [((scale + scale * 0.5 * rng.normal(size=m.nx)).tolist()
-                   if key == "tanks" else rng.normal(size=m.nx).tolist(),
+        ss = m.state_space(**skw)
+        points = [((scale + scale * 0.5 * rng.normal(size=ss.nx)).tolist()
+                   if key == "tanks" else rng.normal(size=ss.nx).tolist(),
                    rng.normal(size=m.nu).tolist()) for _ in range(4)]
         spec[key] = {"path": str(path), "points": points}
-        refs[key] = (m, m.state_space(**skw), _reference(m.state_space(**skw), points))
+        refs[key] = (m, ss, _reference(ss, points))
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     (tmp_path / "runner.py").write_text(_RUNNER)
     proc = subprocess.run([sys.executable, str(tmp_path / "runner.py"),
@@ -349,7 +356,7 @@ def test_export_python_matches_jax_without_jax(tmp_path):
     assert got.pop("loaded") == []
     for key, (m, ss, ref) in refs.items():
         g = got[key]
-        assert g["NX"] == m.nx and g["TS"] == ss.Ts
+        assert g["NX"] == ss.nx and g["TS"] == ss.Ts
         assert g["PARAMETER_NAMES"] == [p.name for p in m.parameters]
         if m.noise_variance is None:
             assert g["R"] is None
@@ -364,6 +371,8 @@ def test_export_python_matches_jax_without_jax(tmp_path):
                 np.testing.assert_allclose(np.asarray(res[k]), np.asarray(r[k]), rtol=0,
                                            atol=1e-12, err_msg=f"{key} {k}")
     assert got["robot"]["METHOD"] == "rk4" and got["robot"]["N_SUBSTEPS"] == 20
+    assert got["robot"]["NX"] == 6 and got["robot_zoh"]["NX"] == 5
+    assert got["robot"]["INPUT_HOLD"] == "foh" and got["robot_zoh"]["INPUT_HOLD"] == "zoh"
     assert got["osc_model"]["METHOD"] == "rk4" and got["osc_model"]["N_SUBSTEPS"] == 2
     assert got["disc"]["METHOD"] == "discrete"
 

@@ -261,11 +261,13 @@ def _greybox(est: Any, val: Any, quick: bool, rep: _Report, progress: bool) -> _
     # (gain_sampling="euler"); the continuous-time K Λ Kᵀ taken as a per-sample covariance
     # overstates it by 1/Ts². A run starts at rest: deflections zero, the three speeds at the
     # record's first measured speed (the model's own initial-state rule); P0 is the model's state
-    # prior (the spread of its states on the estimation data).
+    # prior (the spread of its states on the estimation data). The model holds the torque
+    # band-limited, so the form ramps it linearly between samples (its state carries the
+    # previous torque, the first one the record's own first sample).
     def form(d: Any) -> Any:
         y0 = float(d.y[0, 0])
         return pm.state_space(method="euler", substeps=100, gain_sampling="euler",
-                              x0=np.array([0.0, 0.0, y0, y0, y0]))
+                              x0=np.array([0.0, 0.0, y0, y0, y0]), u0=d.u[0])
 
     run = _ModelRun("greybox", "Grey box, predictor form", pm, str(nlgr) + "\n\n" + str(pm),
                     float(pm.report.fit_percent[0]), float(sim_v.fits[nlgr.name][0, 0]),

@@ -178,7 +178,8 @@ class IdentifiedModel(abc.ABC):
     # ------------------------------------------------------------------ helpers
     def _state_space_form(self, f: Any, h: Any, *, kwargs: dict[str, Any], Q: Any, R: Any,
                           S: Any = None, x0: Any = None, P0: Any = None, nx: int | None = None,
-                          Ts: float | None = None) -> StateSpaceForm:
+                          Ts: float | None = None,
+                          state_names: Any = None) -> StateSpaceForm:
         """The one place a model's :class:`StateSpaceForm` is assembled.
 
         Every family's ``state_space()`` builds its ``f``, ``h`` and noise here, with the
@@ -191,6 +192,7 @@ class IdentifiedModel(abc.ABC):
             Q, R, S, x0, P0: the noise covariances, initial state and its covariance.
             nx: number of states of the form (default the model's).
             Ts: the form's sample period (default the model's).
+            state_names: the form's state names (default the model's).
 
         ``x0`` and ``P0`` left as None default to the model's :attr:`state_prior` (the mean and
         covariance of its states along the estimation data) when it has one.
@@ -205,7 +207,8 @@ class IdentifiedModel(abc.ABC):
             P0 = prior[1].copy() if P0 is None else P0
         return StateSpaceForm(
             f=f, h=h, nx=n, Q=Q, R=R, S=S, x0=x0, P0=P0,
-            Ts=self.Ts if Ts is None else Ts, nu=self.nu, state_names=self.state_names,
+            Ts=self.Ts if Ts is None else Ts, nu=self.nu,
+            state_names=self.state_names if state_names is None else state_names,
             input_names=self.input_names, output_names=self.output_names, name=self.name,
             source=ModelSource(self, dict(kwargs), f, h))
 

@@ -195,6 +195,10 @@ class StateSpaceForm:
             kw = arrays_to_tree(meta["kwargs"], arrays)
             kw = {k: (v.item() if isinstance(v, np.ndarray) and v.ndim == 0 else v)
                   for k, v in kw.items()}
+            # Arguments whose default changed since older files were written: those files
+            # meant the old default (e.g. a grey box's zero-order-hold form).
+            for k, v in getattr(model, "legacy_form_kwargs", {}).items():
+                kw.setdefault(k, v)
             built = model.state_space(**kw)
             f, h = built.f, built.h
             src = ModelSource(model, kw, f, h)

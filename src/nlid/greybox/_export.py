@@ -58,6 +58,50 @@ def _transition(x, u):
 """,
 }
 
+# With a first-order hold the module's state is the model's state one sample back and the
+# input then (see GreyBox.state_space(input_hold="foh")); the input ramps from that input to
+# the current one over the interval, at the same sub-step times as the JAX core.
+_FOH_SOURCE = {
+    "euler": """
+def _advance(x, up, u):
+    h = TS / N_SUBSTEPS
+    for i in range(N_SUBSTEPS):
+        t = 0.0 + i * h
+        x = x + h * _call(t, x, up + (t / TS) * (u - up))[0]
+    return x
+""",
+    "rk4": """
+def _advance(x, up, u):
+    h = TS / N_SUBSTEPS
+
+    def ua(t):
+        return up + (t / TS) * (u - up)
+
+    for i in range(N_SUBSTEPS):
+        t = 0.0 + i * h
+        k1 = _call(t, x, ua(t))[0]
+        k2 = _call(t + h / 2, x + h / 2 * k1, ua(t + h / 2))[0]
+        k3 = _call(t + h / 2, x + h / 2 * k2, ua(t + h / 2))[0]
+        k4 = _call(t + h, x + h * k3, ua(t + h))[0]
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+""",
+}
+
+_FOH_TAIL = """
+def _transition(z, u):
+    return np.concatenate([_advance(z[:NX_MODEL], z[NX_MODEL:], u), u.astype(z.dtype)])
+
+
+def _measure(z, u):
+    return _call(0.0, _advance(z[:NX_MODEL], z[NX_MODEL:], u), u)[1]
+"""
+
+_ZOH_MEASURE = """
+def _measure(x, u):
+    return _call(0.0, x, u)[1]
+"""
+
 # The module's source: an f-string for the fixed constants, then a Template whose fields are
 # the model function's name (``ode``), the ``args`` literal, the shared input check (``check``)
 # and the transition step (``step``).
@@ -73,12 +117,9 @@ $check
 
 def _call(t, x, u):
     dx, y = _ode(t, x, u, PARAMETERS, ARGS)
-    return np.reshape(np.asarray(dx), (NX,)), np.reshape(np.asarray(y), (NY,))
+    return np.reshape(np.asarray(dx), (NX_MODEL,)), np.reshape(np.asarray(y), (NY,))
 
 $step
-
-def _measure(x, u):
-    return _call(0.0, x, u)[1]
 
 
 def _complex_step(fun, x, u, n_out):
@@ -119,12 +160,19 @@ def measurement_jacobian(x, u):
 ''')
 
 
-def _greybox_export_description(scheme: str, fname: str) -> str:
+def _greybox_export_description(scheme: str, fname: str, foh: bool) -> str:
     f = {"discrete": "x(k+1) = F(0, x(k), u(k)) (the discrete-time model function)",
-         "euler": "N_SUBSTEPS explicit Euler steps of dx/dt = F(t, x, u(k)) over TS",
-         "rk4": "N_SUBSTEPS classical Runge-Kutta (RK4) steps of dx/dt = F(t, x, u(k)) over TS"}
+         "euler": "N_SUBSTEPS explicit Euler steps of dx/dt = F(t, x, u(t)) over TS",
+         "rk4": "N_SUBSTEPS classical Runge-Kutta (RK4) steps of dx/dt = F(t, x, u(t)) over TS"}
+    if foh:
+        return (f"Model function (NumPy form): {fname}(t, x, u, p, args) -> (dx, y).\n"
+                "State z = [x(k-1); u(k-1)] (NX = NX_MODEL + NU, first-order input hold):\n"
+                f"state function z(k+1) = [x(k); u(k)], x(k) by {f[scheme]} from x(k-1) with\n"
+                "u(t) ramping from u(k-1) to u(k), t from 0.\n"
+                "Measurement function: y = H(0, x(k), u(k)) with the same x(k).\n"
+                "Jacobians: complex-step differentiation of the same NumPy code.")
     return (f"Model function (NumPy form): {fname}(t, x, u, p, args) -> (dx, y).\n"
-            f"State function: {f[scheme]}, input held, t from 0.\n"
+            f"State function: {f[scheme]}, input held (u(t) = u(k)), t from 0.\n"
             "Measurement function: y = H(0, x, u).\n"
             "Jacobians: complex-step differentiation of the same NumPy code.")
 
@@ -215,7 +263,7 @@ def _numpy_literal(obj: Any, where: str) -> str:
 
 def export_greybox(model: Any, path: str | Path, *, numpy_fn: Callable[..., Any] | None,
                    method: str, substeps: int, Ts: float | None, weights: str,
-                   check: bool) -> Path:
+                   check: bool, input_hold: str | None = None, u0: Any = None) -> Path:
     """Write the NumPy module of ``model`` (see :meth:`GreyBox.export_python`)."""
     core = model._core
     if method not in ("model", "euler", "rk4"):
@@ -236,7 +284,9 @@ def export_greybox(model: Any, path: str | Path, *, numpy_fn: Callable[..., Any]
     ss = model.state_space(
         Ts=Ts, method=method, substeps=substeps if method != "model" else 100,
         Q=None if model.is_predictor else np.zeros((model.nx, model.nx)),
-        R=np.eye(model.ny) if model.noise_variance is None else None)
+        R=np.eye(model.ny) if model.noise_variance is None else None,
+        input_hold=input_hold, u0=u0)
+    foh = ss.nx != model.nx
     candidate = numpy_fn if numpy_fn is not None else getattr(core.fn, "numpy_fn", core.fn)
     if numpy_fn is not None and not callable(numpy_fn):
         raise TypeError(f"'numpy_fn' must be a function; got {type(numpy_fn).__name__}")
@@ -246,12 +296,13 @@ def export_greybox(model: Any, path: str | Path, *, numpy_fn: Callable[..., Any]
     w = NumpyModuleWriter(
         f"Exported nlid grey-box model {model.name!r} ({kind}, nx={model.nx}, nu={model.nu}, "
         f"ny={model.ny}).",
-        _greybox_export_description(scheme, fname),
+        _greybox_export_description(scheme, fname, foh),
     )
     w.add_arrays({f"p{i}": p.value for i, p in enumerate(model.parameters)})
-    for k, v in (("NX", model.nx), ("NU", model.nu), ("NY", model.ny), ("TS", float(ss.Ts)),
-                 ("METHOD", scheme), ("N_SUBSTEPS", n_sub),
-                 ("STATE_NAMES", model.state_names), ("INPUT_NAMES", model.input_names),
+    for k, v in (("NX", ss.nx), ("NX_MODEL", model.nx), ("NU", model.nu), ("NY", model.ny),
+                 ("TS", float(ss.Ts)), ("METHOD", scheme), ("N_SUBSTEPS", n_sub),
+                 ("INPUT_HOLD", "foh" if foh else "zoh"),
+                 ("STATE_NAMES", list(ss.state_names)), ("INPUT_NAMES", model.input_names),
                  ("OUTPUT_NAMES", model.output_names),
                  ("PARAMETER_NAMES", [p.name for p in model.parameters])):
         w.add_constant(k, v)
@@ -262,7 +313,8 @@ def export_greybox(model: Any, path: str | Path, *, numpy_fn: Callable[..., Any]
     w.add_constant("PROCESS_NOISE", np.asarray(ss.Q, float) if known_q else None)
     w.add_source(src)
     w.add_source(_GREYBOX_SOURCE.substitute(ode=fname, args=args_src, check=CHECK_SOURCE,
-                                            step=_STEP_SOURCE[scheme]))
+                                            step=(_FOH_SOURCE[scheme] + _FOH_TAIL) if foh
+                                            else (_STEP_SOURCE[scheme] + _ZOH_MEASURE)))
     out = w.write(path, weights=weights)
     if check:
         check_export(out, ss, hint=(

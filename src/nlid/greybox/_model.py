@@ -26,7 +26,13 @@ from ..core._report import report_from_state, report_to_state
 from ..core._serialize import function_ref, pack, register, unpack
 from ..core._statespace import StateSpaceForm
 from ..data._data import IOData
-from ..data._validation import as_float_array, as_matrix, check_names, check_psd
+from ..data._validation import (
+    as_float_array,
+    as_matrix,
+    check_finite,
+    check_names,
+    check_psd,
+)
 from ._parameters import Parameter, check_parameter_list
 
 __all__ = [
@@ -552,11 +558,15 @@ class GreyBox(IdentifiedModel):
         return np.stack(out)
 
     # ------------------------------------------------------------------ state space
+    # Forms saved before ``state_space(input_hold=)`` existed held the input constant.
+    legacy_form_kwargs = {"input_hold": "zoh"}
+
     def state_space(self, *, Ts: float | None = None,
                     method: Literal["model", "euler", "rk4"] = "model",
                     substeps: int = 100, Q: Any = None, R: Any = None, x0: Any = None,
                     P0: Any = None, experiment: int = 0,
                     gain_sampling: Literal["none", "euler"] = "none",
+                    input_hold: Literal["zoh", "foh"] | None = None, u0: Any = None,
                     **renamed: Any) -> StateSpaceForm:
         """The model as ``x+ = f(x, u) + w``, ``y = h(x, u) + v`` for the state estimators.
 
@@ -585,9 +595,41 @@ class GreyBox(IdentifiedModel):
             x0: initial state (nx,) (default the model's, of ``experiment``).
             P0: initial state covariance (nx, nx) or None (the estimator's default).
             experiment: which experiment's initial state to use.
+            input_hold: how the input moves between samples in ``f``. ``None`` (default):
+                as the model's own hold, ``"foh"`` for a continuous-time model that holds its
+                input ``"foh"`` or band-limited (``"bl"``, which needs samples beyond the next
+                one), else ``"zoh"``. ``"zoh"`` holds ``u(k)`` over the interval, so the form
+                has the model's states. ``"foh"`` interpolates linearly from one input sample
+                to the next, as a continuous-time model of smooth (anti-alias filtered,
+                decimated) inputs needs: on such records a zero-order hold delays the input by
+                half a sample (on the measured robot-arm record, the predictor form's 10-step
+                EKF fit on a held-out half is 78.8 % with "zoh" and 83.1 % with "foh"). A
+                transition from ``t(k)`` to ``t(k+1)`` then needs ``u(k+1)``, which a filter
+                only has at ``t(k+1)``; so the form's state is the model's state one sample
+                back and the input then, ``z(k) = [x(t(k-1)); u(k-1)]`` (``nx + nu`` states),
+                with ``f(z, u) = [Φ(z); u]`` and ``h(z, u) = g(Φ(z), u)``, ``Φ`` the model's
+                state at ``t(k)`` from ``x(t(k-1))`` with the input ramping from ``u(k-1)`` to
+                ``u(k)``. The outputs and the fit are those of the current sample; the state
+                estimates lag one sample. ``Q`` is ``Q`` of the model's states padded with
+                zeros (the stored input is known exactly); ``x0`` (nx,) or (nx + nu,) and
+                ``P0`` (nx, nx) or (nx + nu, nx + nu) are taken as the state one sample before
+                the record (a ``P0`` of the model's states gets the variance
+                ``(1e-6 max(1, |u0|))²`` for the stored input).
+            u0: with ``input_hold="foh"``, the input before the first sample (nu,); default
+                zeros. Pass the record's first input sample (``data.u[0]``): the first
+                transition then holds it, where zeros would ramp from no input.
 
         Returns:
             :class:`nlid.StateSpaceForm`.
+
+        Example:
+            >>> import nlid
+            >>> est = nlid.datasets.robot_arm()[0].resample(1, 10)[:200]
+            >>> pm = nlid.models.robot_arm(est, predictor=True)
+            >>> pm.noise_variance = 1.0
+            >>> ss = pm.state_space(method="rk4", substeps=10, input_hold="foh", u0=est.u[0])
+            >>> ss.nx, ss.state_names[-1]
+            (6, 'Torque (previous sample)')
         """
         if "process_noise" in renamed:
             old = renamed["process_noise"]
@@ -615,6 +657,16 @@ class GreyBox(IdentifiedModel):
             raise ValueError(f"'method' must be 'model', 'euler' or 'rk4'; got {method!r}")
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"'substeps' must be a positive integer; got {substeps!r}")
+        if input_hold is None:
+            input_hold = "foh" if core.input_hold in ("foh", "bl") and self.Ts == 0 else "zoh"
+        if input_hold not in ("zoh", "foh"):
+            raise ValueError(f"'input_hold' must be 'zoh', 'foh' or None; got {input_hold!r}")
+        foh = input_hold == "foh" and self.Ts == 0
+        if input_hold == "foh" and self.Ts > 0:
+            raise ValueError("input_hold='foh' is for continuous-time models; this model is "
+                             f"discrete-time (Ts = {self.Ts})")
+        if u0 is not None and not foh:
+            raise ValueError("'u0' is only used with input_hold='foh'")
         Q_in, R_in = Q, R
         if R is None:
             if self.noise_variance is None:
@@ -638,18 +690,19 @@ class GreyBox(IdentifiedModel):
         if self.needs_measured_output and _uses_measured(args):
             raise ValueError("the model function reads MeasuredOutput: it has no state-space "
                              "form without measured data")
-        if method in ("euler", "rk4") and self.Ts == 0:
-            # A fixed-step copy of the core: smooth in x (the unscented and particle filters
-            # see no step-size decisions), same ODE, same input hold.
-            fixed = _Core(core.fn, core.nx, core.nu, core.ny, core.layout, 0.0, method,
-                          core.rtol, core.atol, int(substeps), "zoh", core.max_steps, None,
-                          core.gain_method)
-
-            def f(x: jax.Array, u: jax.Array) -> jax.Array:
-                return fixed.advance(x, 0.0, Ts_, u, u, p, args, None)[0]
+        hold = "foh" if foh else "zoh"
+        if (method in ("euler", "rk4") and self.Ts == 0) or foh:
+            # A fixed-step copy of the core (smooth in x: the unscented and particle filters
+            # see no step-size decisions), or the model's solver with the chosen hold.
+            step = method if method in ("euler", "rk4") else core.solver
+            ode = _Core(core.fn, core.nx, core.nu, core.ny, core.layout, 0.0, step,
+                        core.rtol, core.atol, int(substeps) if step != core.solver
+                        else core.substeps, hold, core.max_steps, None, core.gain_method)
         else:
-            def f(x: jax.Array, u: jax.Array) -> jax.Array:
-                return core.advance(x, 0.0, Ts_, u, u, p, args, None)[0]
+            ode = core
+
+        def f(x: jax.Array, u: jax.Array) -> jax.Array:
+            return ode.advance(x, 0.0, Ts_, u, u, p, args, None)[0]
 
         def hfun(x: jax.Array, u: jax.Array) -> jax.Array:
             return core.call(0.0, x, u, p, args)[1]
@@ -664,7 +717,60 @@ class GreyBox(IdentifiedModel):
                   "x0": None if x0 is None else np.array(x0, float),
                   "P0": None if P0 is None else np.array(P0, float),
                   "experiment": int(experiment), "gain_sampling": gain_sampling}
-        return self._state_space_form(f, hfun, kwargs=kwargs, Q=Q, R=R, x0=x0v, P0=P0, Ts=Ts_)
+        kwargs["input_hold"] = input_hold
+        if not foh:
+            return self._state_space_form(f, hfun, kwargs=kwargs, Q=Q, R=R, x0=x0v, P0=P0,
+                                          Ts=Ts_)
+        kwargs["u0"] = None if u0 is None else np.array(u0, float)
+        return self._foh_form(ode, hfun, p, args, Ts_, kwargs, Q, R, x0v, P0, u0)
+
+    def _foh_form(self, ode: Any, hfun: Any, p: Any, args: Any, Ts_: float,
+                  kwargs: dict[str, Any], Q: Any, R: Any, x0v: Any, P0: Any, u0: Any
+                  ) -> StateSpaceForm:
+        """The ``input_hold="foh"`` form of :meth:`state_space` (see there)."""
+        nx, nu = self.nx, self.nu
+        n = nx + nu
+        u0v = np.zeros(nu) if u0 is None else check_finite(
+            as_float_array(u0, "u0").reshape(-1), "u0")
+        if u0v.size != nu:
+            raise ValueError(f"'u0' must hold {nu} input value(s); got {u0v.size}")
+        x0a = np.asarray(x0v, dtype=float).reshape(-1)
+        if x0a.size == nx:
+            x0a = np.concatenate([x0a, u0v])
+        elif x0a.size != n:
+            raise ValueError(f"'x0' must have {nx} (the model's states) or {n} entries (with "
+                             f"the previous input) for input_hold='foh'; got {x0a.size}")
+        Qm = as_matrix(Q, "Q", (nx, nx))
+        Qa = np.zeros((n, n))
+        Qa[:nx, :nx] = Qm
+        prior = self.state_prior
+        if P0 is None and prior is not None and prior[1].shape == (nx, nx):
+            P0 = prior[1]
+        if P0 is not None:
+            P0 = np.asarray(P0, dtype=float)
+            if P0.shape == (nx, nx):
+                # The stored input is known; a covariance must still be positive definite, so
+                # it gets a variance far below any input's resolution.
+                Pa = np.diag(np.concatenate([np.zeros(nx),
+                                             (1e-6 * np.maximum(1.0, np.abs(u0v))) ** 2]))
+                Pa[:nx, :nx] = P0
+                P0 = Pa
+            elif P0.shape != (n, n):
+                raise ValueError(f"'P0' must have shape ({nx}, {nx}) or ({n}, {n}) for "
+                                 f"input_hold='foh'; got {P0.shape}")
+
+        def phi(z: jax.Array, u: jax.Array) -> jax.Array:
+            return ode.advance(z[:nx], 0.0, Ts_, z[nx:], u, p, args, None)[0]
+
+        def f(z: jax.Array, u: jax.Array) -> jax.Array:
+            return jnp.concatenate([phi(z, u), jnp.asarray(u, dtype=z.dtype)])
+
+        def h(z: jax.Array, u: jax.Array) -> jax.Array:
+            return hfun(phi(z, u), u)
+
+        names = list(self.state_names) + [f"{n_} (previous sample)" for n_ in self.input_names]
+        return self._state_space_form(f, h, kwargs=kwargs, Q=Qa, R=R, x0=x0a, P0=P0, Ts=Ts_,
+                                      nx=n, state_names=names)
 
     # ------------------------------------------------------------------ saving
     def _get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -750,6 +856,8 @@ class GreyBox(IdentifiedModel):
         Ts: float | None = None,
         weights: Literal["embed", "npz"] = "embed",
         check: bool = True,
+        input_hold: Literal["zoh", "foh"] | None = None,
+        u0: Any = None,
     ) -> Path:
         """Write a standalone NumPy module with the state and measurement functions.
 
@@ -791,6 +899,9 @@ class GreyBox(IdentifiedModel):
             weights: ``"embed"`` (parameter values as exact literals) or ``"npz"`` (sidecar).
             check: evaluate the written module once and compare it with ``jax.jacfwd`` of
                 ``state_space()`` (refusing a NumPy function that does not reproduce the model).
+            input_hold, u0: as in :meth:`state_space`; with ``"foh"`` (the default for a model
+                that holds its input ``"foh"`` or ``"bl"``) the module's state is
+                ``[x(k-1); u(k-1)]`` (``NX = NX_MODEL + NU``, ``INPUT_HOLD = "foh"``).
 
         Returns:
             Path of the module.
@@ -802,7 +913,7 @@ class GreyBox(IdentifiedModel):
                 :class:`MeasuredOutput`.
         """
         return export_greybox(self, path, numpy_fn=numpy_fn, method=method, substeps=substeps,
-                              Ts=Ts, weights=weights, check=check)
+                              Ts=Ts, weights=weights, check=check, input_hold=input_hold, u0=u0)
 
     # ------------------------------------------------------------------ display
     def _repr_structure(self) -> list[str]:
