@@ -104,6 +104,7 @@ _LAZY: dict[str, tuple[str, ...]] = {
     "narx._regressors": ("CustomRegressor", "LinearRegressor", "PolynomialRegressor"),
     # linear models and Hammerstein-Wiener
     "hw._model": ("HammersteinWiener", "nlhw"),
+    "hw._wiener_hammerstein": ("WienerHammerstein", "nlwh"),
     "hw._linear": ("PolynomialModel", "arx", "oe"),
     "hw._nonlinearities": ("DeadZone", "NetworkNonlinearity", "PiecewiseLinear",
                            "Polynomial1D", "Saturation", "StaticNonlinearity", "UnitGain"),
@@ -217,6 +218,8 @@ if TYPE_CHECKING:  # what type checkers and editors see; nothing of this runs
     # linear models and Hammerstein-Wiener
     from .hw._model import HammersteinWiener as HammersteinWiener
     from .hw._model import nlhw as nlhw
+    from .hw._wiener_hammerstein import WienerHammerstein as WienerHammerstein
+    from .hw._wiener_hammerstein import nlwh as nlwh
     from .hw._linear import PolynomialModel as PolynomialModel
     from .hw._linear import arx as arx
     from .hw._linear import oe as oe
