@@ -55,6 +55,8 @@ def _fitted() -> dict[str, tuple[object, nlid.IOData]]:
     hw = nlid.nlhw(d, (2, 2, 1), nlid.PiecewiseLinear(3), nlid.PiecewiseLinear(3), max_iter=2,
                    progress=False, name="hw")
     oe = nlid.oe(d, (2, 2, 1), name="oe")
+    wh = nlid.nlwh(d, (2, 2, 1), nlid.PiecewiseLinear(3), (1, 1, 0), max_iter=2, progress=False,
+                   name="wh")
     xy = _lagged_record()
     nss0 = nlid.NeuralStateSpace(xy.ny - 1, 1, xy.ny, xy.Ts,
                                  state_network=nlid.MLP([4], "tanh"),
@@ -70,11 +72,11 @@ def _fitted() -> dict[str, tuple[object, nlid.IOData]]:
                             d.u, 0.1, output_names=["y"], input_names=["u"])
     grey = nlid.predictor_form(nlid.nlgreyest(grey_data, grey0, max_iter=2, progress=False))
     grey.noise_variance = np.array([[0.01]])
-    return {"nlarx": (narx, d), "nlhw": (hw, d), "oe": (oe, d), "nss": (nss, xy),
-            "greybox": (grey, grey_data)}
+    return {"nlarx": (narx, d), "nlhw": (hw, d), "nlwh": (wh, d), "oe": (oe, d),
+            "nss": (nss, xy), "greybox": (grey, grey_data)}
 
 
-FAMILIES = ["nlarx", "nlhw", "oe", "nss", "greybox"]
+FAMILIES = ["nlarx", "nlhw", "nlwh", "oe", "nss", "greybox"]
 
 
 def _ss(model: object, data: nlid.IOData) -> nlid.StateSpaceForm:
@@ -115,8 +117,10 @@ def test_tampered_file_is_refused(family: str, tmp_path: Path) -> None:
     path = model.save(tmp_path / f"{family}.nlid")
     with np.load(path, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
-    # Change the last bit of one stored number (the largest array), keep the stored digest.
-    key = max((k for k in arrays if not k.startswith("__")), key=lambda k: arrays[k].size)
+    # Change the last bit of one stored number (the largest floating-point array: nextafter
+    # leaves a bool or an integer as it was), keep the stored digest.
+    key = max((k for k in arrays if not k.startswith("__")
+               and np.issubdtype(arrays[k].dtype, np.floating)), key=lambda k: arrays[k].size)
     a = arrays[key].copy()
     a.reshape(-1)[0] = np.nextafter(a.reshape(-1)[0], np.inf)
     arrays[key] = a
@@ -218,6 +222,7 @@ _MEANING: dict[str, str] = {
 _STATE_SPACE: dict[str, Callable[..., object]] = {
     "NonlinearARX": nlid.NonlinearARX.state_space,
     "HammersteinWiener": nlid.HammersteinWiener.state_space,
+    "WienerHammerstein": nlid.WienerHammerstein.state_space,
     "PolynomialModel": nlid.PolynomialModel.state_space,
     "NeuralStateSpace": nlid.NeuralStateSpace.state_space,
     "GreyBox": nlid.GreyBox.state_space,

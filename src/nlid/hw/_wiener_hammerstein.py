@@ -528,16 +528,17 @@ def _allocations(roots: np.ndarray, n: int) -> list[tuple[np.ndarray, np.ndarray
     groups = _root_groups(np.asarray(roots, complex))
     while True:
         sizes = [g.size for g in groups]
-        out = []
+        out: dict[tuple[complex, ...], tuple[np.ndarray, np.ndarray]] = {}
         for r in range(len(groups) + 1):
             for sub in itertools.combinations(range(len(groups)), r):
                 if sum(sizes[i] for i in sub) == n:
                     rest = [i for i in range(len(groups)) if i not in sub]
                     pick = np.concatenate([groups[i] for i in sub] + [np.zeros(0, complex)])
                     left = np.concatenate([groups[i] for i in rest] + [np.zeros(0, complex)])
-                    out.append((pick, left))
+                    # repeated roots give the same split several times: keep one
+                    out.setdefault(tuple(np.round(np.sort_complex(pick), 12)), (pick, left))
         if out:
-            return out
+            return list(out.values())
         pairs = [i for i, g in enumerate(groups) if g.size == 2]
         i = max(pairs, key=lambda j: abs(groups[j][0]))
         r = np.abs(groups[i][0]) * np.sign(groups[i][0].real or 1.0)
