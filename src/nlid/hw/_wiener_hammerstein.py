@@ -97,6 +97,8 @@ from ._nonlinearities import PiecewiseLinear, StaticNonlinearity, check_nonlinea
 __all__ = ["WienerHammerstein", "nlwh"]
 
 _WH_HINT = "choose other orders, another nonlinearity or other start values"
+# Iterations of the short joint search from each of the best splits (nlwh's split_starts).
+_SHORT_ITER = 10
 
 
 @register
@@ -233,10 +235,10 @@ class WienerHammerstein(IdentifiedModel):
         meta["first"] = pack(self.first, "first", arrays)
         meta["nonlinearity"] = pack(self.nonlinearity, "nonlinearity", arrays)
         meta["second"] = pack(self.second, "second", arrays)
-        if self.initial_states is not None:
-            arrays["initial_states"] = np.asarray(self.initial_states, dtype=float)
-        if self.gauge_fixed is not None:
-            arrays["gauge_fixed"] = np.asarray(self.gauge_fixed, dtype=bool)
+        for key, value, kind in (("initial_states", self.initial_states, float),
+                                 ("gauge_fixed", self.gauge_fixed, bool)):
+            if value is not None:  # both are None on a model built by hand
+                arrays[key] = np.asarray(value, dtype=kind)
         return meta, arrays
 
     @classmethod
@@ -246,8 +248,8 @@ class WienerHammerstein(IdentifiedModel):
         m = cls(parts["first"], parts["nonlinearity"], parts["second"],
                 noise_variance=arrays["noise_variance"])
         restore_model_meta(m, meta, arrays)
-        m.initial_states = _optional_array(arrays, "initial_states")
-        m.gauge_fixed = _optional_array(arrays, "gauge_fixed")
+        m.initial_states, m.gauge_fixed = (_optional_array(arrays, k)
+                                           for k in ("initial_states", "gauge_fixed"))
         return m
 
     def export_python(self, path: str | Path, *, weights: str = "embed", Q: Any = None,
@@ -265,15 +267,15 @@ class WienerHammerstein(IdentifiedModel):
         ``PROCESS_NOISE`` (Q of ``state_space(Q=...)``, zero if None). It imports only NumPy.
 
         Args:
-            path: the ``.py`` file to write.
-            weights: ``"embed"`` (exact literals in the module) or ``"npz"`` (sidecar file).
+            path: where to write the module (``.py``).
+            weights: ``"embed"`` writes the parameters as exact literals, ``"npz"`` into a
+                sidecar file next to the module.
             Q: the process-noise covariance to store (as in :meth:`state_space`).
-            check: evaluate the written module once and compare it with the model's JAX form
-                and ``jax.jacfwd`` of it (raising TypeError, and removing the file, on a
-                difference).
+            check: run the written module once against the JAX form and its ``jax.jacfwd``
+                Jacobians; a difference raises TypeError and removes the file.
 
         Returns:
-            Path of the module.
+            The module's path.
 
         Raises:
             TypeError: a nonlinearity without a NumPy form.
@@ -358,8 +360,9 @@ def measurement_jacobian(x, u):
 
 # --------------------------------------------------------------------------- estimation
 def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
-         second_orders: Sequence[Any], *, max_iter: int = 20, search: str = "lm",
-         initial_state: str = "zero", max_splits: int = 2000, progress: bool = True,
+         second_orders: Sequence[Any], *, max_iter: int = 100, search: str = "lm",
+         initial_state: str = "zero", max_splits: int = 2000, split_starts: int = 3,
+         progress: bool = True,
          name: str = "") -> WienerHammerstein:
     """Estimate a Wiener-Hammerstein (L-N-L) model ``y = G2 f(G1 u) + e``.
 
@@ -376,12 +379,18 @@ def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
             Uninitialised ones are initialised from the range of v; given parameters are the
             start (then the nonlinearity-alone fit of step 3 is skipped).
         second_orders: ``(nb2, nf2, nk2)`` of G2 (scalars).
-        max_iter: iterations of the BLA fit and of the joint search.
+        max_iter: iterations of the BLA fit, and of the winning split's joint search in all
+            (the short searches from the other ``split_starts`` add 10 each). The joint
+            search of an L-N-L chain creeps along a curved valley (the two blocks trade poles
+            through the nonlinearity); hence the default of 100 rather than the toolbox's 20.
         search: ``"lm"`` (default), ``"gn"``, ``"gna"``, ``"auto"`` or ``"trf"``.
         initial_state: ``"zero"`` (default) or ``"estimate"``: both blocks' initial states of
             every experiment are estimated jointly (``model.initial_states``).
         max_splits: most pole/zero splits to score; more candidates raise a ValueError (lower
             the orders).
+        split_starts: the best this many splits (by the proxy cost of step 2) each start a
+            short joint search (10 iterations); the one with the lowest simulation cost goes
+            on to ``max_iter`` iterations in all. 1 takes the proxy's best split alone.
         progress: show progress bars.
         name: model name.
 
@@ -426,6 +435,8 @@ def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
         raise ValueError(f"'max_iter' must be a non-negative integer; got {max_iter!r}")
     if int(max_splits) != max_splits or max_splits < 1:
         raise ValueError(f"'max_splits' must be a positive integer; got {max_splits!r}")
+    if int(split_starts) != split_starts or split_starts < 1:
+        raise ValueError(f"'split_starts' must be a positive integer; got {split_starts!r}")
     if initial_state not in ("zero", "estimate"):
         raise ValueError(f"'initial_state' must be 'zero' or 'estimate'; got {initial_state!r}")
     n_lin = int(nb1.sum() + nf1.sum()) + nb2 + nf2
@@ -453,32 +464,61 @@ def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
         g1, g2 = _split_blocks(c, int(nk1[0]), nk2, bla._B[0][int(nk1[0] + nk2):])
         v = np.concatenate([sp_lfilter(*g1, u[:, 0]) for u in data.us])
         scored.append(_proxy_cost(v, target, g2, [len(y) for y in data.ys], n_knots))
-    k_best = int(np.argmin(scored))
-    g1, g2 = _split_blocks(cands[k_best], int(nk1[0]), nk2, bla._B[0][int(nk1[0] + nk2):])
-    b1s, f1s = [g1[0]], [g1[1]]
-    for i in range(1, nu):  # G1_i from G2 u_i to BLA_i u_i (see the module docstring)
-        di = IOData([sp_lfilter(bla._B[i], bla._F[i], u[:, i]) for u in d0.us],
-                    [sp_lfilter(*g2, u[:, i]) for u in d0.us], data.Ts)
-        gi, _ = fit_oe(di, (nb1[i], nf1[i], nk1[i]), max_iter=max_iter, search=search,
-                       initial_state="zero", progress=False)
-        b1s.append(gi._B[0])
-        f1s.append(gi._F[0])
-    th1 = np.concatenate([b[k:] for b, k in zip(b1s, nk1, strict=True)]
-                         + [f[1:] for f in f1s])
-    b2, f2 = g2[0][nk2:], g2[1][1:]
-
-    # 3. the nonlinearity from the range of v, fitted alone through the fixed G2.
-    sim1 = oe_residual_fn([], [], nb1, nk1, nf1, False)
     us = [jnp.asarray(u) for u in data.us]
-    vs = [np.asarray(x) for x in sim1(jnp.asarray(th1), us)]
-    v_all = np.concatenate(vs)
-    nl = _initialized(nl_arg, v_all, "range")
-    if not nl_arg.is_initialized:
-        nl = _fit_alone(nl, vs, data.ys, b2, f2, nk2)
+    sim1 = oe_residual_fn([], [], nb1, nk1, nf1, False)
 
-    # 4. joint refinement on the simulation error.
-    res, full0, fixed, free, chain = _joint_search(data, th1, nl, b2, f2, nb1, nf1, nk1, nk2,
-                                                   initial_state, search, max_iter, progress)
+    def start(cand: tuple[np.ndarray, ...]) -> tuple[np.ndarray, StaticNonlinearity,
+                                                     np.ndarray, np.ndarray]:
+        """Steps 2-3 for one split: ``(θ1, f, b2, f2)`` at the start of the joint search."""
+        g1, g2 = _split_blocks(cand, int(nk1[0]), nk2, bla._B[0][int(nk1[0] + nk2):])
+        b1s, f1s = [g1[0]], [g1[1]]
+        for i in range(1, nu):  # G1_i from G2 u_i to BLA_i u_i (see the module docstring)
+            di = IOData([sp_lfilter(bla._B[i], bla._F[i], u[:, i]) for u in d0.us],
+                        [sp_lfilter(*g2, u[:, i]) for u in d0.us], data.Ts)
+            gi, _ = fit_oe(di, (nb1[i], nf1[i], nk1[i]), max_iter=max_iter, search=search,
+                           initial_state="zero", progress=False)
+            b1s.append(gi._B[0])
+            f1s.append(gi._F[0])
+        th1 = np.concatenate([b[k:] for b, k in zip(b1s, nk1, strict=True)]
+                             + [f[1:] for f in f1s])
+        b2, f2 = g2[0][nk2:], g2[1][1:]
+        # 3. the nonlinearity from the range of v, fitted alone through the fixed G2.
+        vs = [np.asarray(x) for x in sim1(jnp.asarray(th1), us)]
+        nl = _initialized(nl_arg, np.concatenate(vs), "range")
+        if not nl_arg.is_initialized:
+            nl = _fit_alone(nl, vs, data.ys, b2, f2, nk2)
+        return th1, nl, b2, f2
+
+    # 4. joint refinement on the simulation error: a short search from each of the best
+    #    `split_starts` splits, then the lowest cost goes on (the proxy ranks splits well when
+    #    the BLA is accurate; on a short or strongly nonlinear record it is not).
+    ranked = [int(k) for k in np.argsort(scored, kind="stable")[:split_starts]]
+    short = max_iter if len(ranked) == 1 else min(max_iter, _SHORT_ITER)
+    tried: list[tuple[int, float]] = []
+    best: tuple[Any, ...] | None = None
+    for k in ranked:
+        th1, nl, b2, f2 = start(cands[k])
+        out = _joint_search(data, th1, nl, b2, f2, nb1, nf1, nk1, nk2, initial_state, search,
+                            short, progress and len(ranked) == 1)
+        tried.append((k, float(out[0].cost)))
+        if best is None or out[0].cost < best[1][0].cost:
+            best = (k, out, nl)
+    assert best is not None
+    k_best, (res, full0, fixed, free, chain), nl = best
+    n_iter, n_fev, history = res.n_iter, res.n_fev, list(res.history)
+    if short < max_iter and res.n_iter >= short:  # the winner goes on from where it stopped
+        full = full0.copy()
+        full[free] = res.theta
+        n1p = int(nb1.sum() + nf1.sum())
+        nl = nl.with_theta(full[n1p:n1p + nl.n_params])
+        p2 = n1p + nl.n_params
+        x0 = full[p2 + nb2 + nf2:] if initial_state == "estimate" else None
+        res, full0, fixed, free, chain = _joint_search(
+            data, full[:n1p], nl, full[p2:p2 + nb2], full[p2 + nb2:p2 + nb2 + nf2], nb1, nf1,
+            nk1, nk2, initial_state, search, max_iter - short, progress, x00=x0)
+        n_iter, n_fev, history = n_iter + res.n_iter, n_fev + res.n_fev, history + list(
+            res.history)
+    th1 = full0[:int(nb1.sum() + nf1.sum())]
     full = full0.copy()
     full[free] = res.theta
     n1p, nnl = th1.size, nl.n_params
@@ -490,11 +530,11 @@ def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
     g2m = PolynomialModel([1.0], b2f, f2f, data.Ts, input_names=["w"],
                           output_names=data.output_names, output_units=data.output_units, nk=nk2)
     yhats = [np.asarray(chain(jnp.asarray(full), u, e))[:, None] for e, u in enumerate(us)]
-    split_text = _split_text(cands[k_best], len(cands), scored)
+    split_text = _split_text(cands[k_best], len(cands), scored, tried)
     report = build_report(data.ys, yhats, n_params=int(free.size), method="NLWH", search=search,
-                          focus="simulation", iterations=res.n_iter, n_fev=res.n_fev,
+                          focus="simulation", iterations=n_iter, n_fev=n_fev,
                           termination=f"{res.termination} {split_text}", elapsed_s=0.0,
-                          loss_history=res.history, data_name=data.name)
+                          loss_history=history, data_name=data.name)
     review_estimate(report, data.ys, yhats, hint=_WH_HINT,
                     findings=unstable_poles(g1m._F, False, "first block's F")
                     + unstable_poles([f2f], False, "second block's F"))
@@ -610,14 +650,20 @@ def _proxy_cost(v: np.ndarray, target: np.ndarray, g2: tuple[np.ndarray, np.ndar
     return float(np.mean((target - X @ c) ** 2))
 
 
-def _split_text(cand: tuple[np.ndarray, ...], n: int, scored: list[float]) -> str:
+def _split_text(cand: tuple[np.ndarray, ...], n: int, scored: list[float],
+                tried: list[tuple[int, float]]) -> str:
     def fmt(r: np.ndarray) -> str:
         return "[" + ", ".join(f"{x.real:.4g}" + (f"{x.imag:+.4g}j" if abs(x.imag) > 0 else "")
                                for x in np.atleast_1d(r)) + "]"
 
     z1, _, p1, _ = cand
-    return (f"Split: G1 took the BLA poles {fmt(p1)} and zeros {fmt(z1)} (best of {n} splits "
-            f"scored; proxy cost {min(scored):.6g}, worst {max(scored):.6g}).")
+    text = (f"Split: G1 took the BLA poles {fmt(p1)} and zeros {fmt(z1)} ({n} splits scored; "
+            f"proxy cost best {min(scored):.6g}, worst {max(scored):.6g}")
+    if len(tried) > 1:
+        ranks = sorted(range(len(scored)), key=lambda j: scored[j])
+        text += "; cost after the short joint search from the splits ranked " + ", ".join(
+            f"{ranks.index(k) + 1}: {c:.6g}" for k, c in tried)
+    return text + ")."
 
 
 # --------------------------------------------------------------------------- the searches
@@ -676,13 +722,19 @@ def wh_chain(nb1: np.ndarray, nf1: np.ndarray, nk1: np.ndarray, fn: Any, n_nl: i
 
 def _joint_search(data: IOData, th1: np.ndarray, nl: StaticNonlinearity, b2: np.ndarray,
                   f2: np.ndarray, nb1: np.ndarray, nf1: np.ndarray, nk1: np.ndarray, nk2: int,
-                  initial_state: str, search: str, max_iter: int, progress: bool
+                  initial_state: str, search: str, max_iter: int, progress: bool,
+                  x00: np.ndarray | None = None
                   ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, Any]:
-    """Step 4 of ``nlwh``: all parameters on the simulation error, the gauge held."""
+    """Step 4 of ``nlwh``: all parameters on the simulation error, the gauge held.
+
+    ``x00``: the stacked initial states to start from (zeros if None) with
+    ``initial_state="estimate"``.
+    """
     nx = sum(block_orders(np.r_[nb1, b2.size], np.r_[nk1, nk2], np.r_[nf1, f2.size], False))
     ne = data.n_experiments
     est = initial_state == "estimate"
-    full0 = np.concatenate([th1, nl.theta, b2, f2] + ([np.zeros(ne * nx)] if est else []))
+    x0 = np.zeros(ne * nx) if x00 is None else np.asarray(x00, float)
+    full0 = np.concatenate([th1, nl.theta, b2, f2] + ([x0] if est else []))
     fixed = np.zeros(full0.size, dtype=bool)
     nb1s = int(nb1.sum())
     fixed[int(np.argmax(np.abs(th1[:nb1s])))] = True
