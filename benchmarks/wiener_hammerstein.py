@@ -64,7 +64,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n-est", type=int, default=20000)
     ap.add_argument("--n-test", type=int, default=20000)
-    ap.add_argument("--max-iter", type=int, default=100)
+    ap.add_argument("--max-iter", type=int, default=300)
     args = ap.parse_args()
     est, _ = record(args.n_est, 0)
     test, _ = record(args.n_test, 1)

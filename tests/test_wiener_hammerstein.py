@@ -67,7 +67,7 @@ def test_noisy_record_reaches_the_noise_floor() -> None:
     assert np.sqrt(np.mean(err**2)) < 0.02
     lin = nlid.oe(d, (3, 4, 1), initial_state="zero")
     e_lin = np.asarray(lin.simulate(d).y).ravel() - y0
-    assert np.sqrt(np.mean(err**2)) < 0.2 * np.sqrt(np.mean(e_lin**2))
+    assert np.sqrt(np.mean(err**2)) < 0.05 * np.sqrt(np.mean(e_lin**2))
 
 
 def test_jacobian_equals_finite_differences() -> None:
@@ -171,3 +171,14 @@ def test_bad_input_is_named() -> None:
     with pytest.raises(ValueError, match="has no parameters"):
         m, _ = _fitted()
         nlid.WienerHammerstein(m.first, nlid.PiecewiseLinear(3), m.second)
+
+
+def test_split_starts_are_reported_and_one_start_takes_the_proxy_best() -> None:
+    m, d = _fitted()
+    assert "short joint search from the splits ranked 1:" in m.report.termination
+    one = nlid.nlwh(d, (2, 2, 1), nlid.Polynomial1D(3), (2, 2, 0), max_iter=5, split_starts=1,
+                    progress=False)
+    assert "short joint search" not in one.report.termination
+    assert one.report.iterations <= 5
+    # the proxy's best split is the first of the ranking: G1 starts with its poles
+    assert "4 splits scored" in one.report.termination

@@ -360,7 +360,7 @@ def measurement_jacobian(x, u):
 
 # --------------------------------------------------------------------------- estimation
 def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
-         second_orders: Sequence[Any], *, max_iter: int = 100, search: str = "lm",
+         second_orders: Sequence[Any], *, max_iter: int = 300, search: str = "lm",
          initial_state: str = "zero", max_splits: int = 2000, split_starts: int = 3,
          progress: bool = True,
          name: str = "") -> WienerHammerstein:
@@ -382,7 +382,8 @@ def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
         max_iter: iterations of the BLA fit, and of the winning split's joint search in all
             (the short searches from the other ``split_starts`` add 10 each). The joint
             search of an L-N-L chain creeps along a curved valley (the two blocks trade poles
-            through the nonlinearity); hence the default of 100 rather than the toolbox's 20.
+            through the nonlinearity); hence the default of 300 rather than the toolbox's 20 (a
+            converged search stops earlier).
         search: ``"lm"`` (default), ``"gn"``, ``"gna"``, ``"auto"`` or ``"trf"``.
         initial_state: ``"zero"`` (default) or ``"estimate"``: both blocks' initial states of
             every experiment are estimated jointly (``model.initial_states``).
@@ -416,7 +417,7 @@ def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
         >>> v = lfilter([0, 0.5], [1, -0.5], u)
         >>> y = lfilter([0, 0.4], [1, -0.6], np.tanh(v))
         >>> m = nlid.nlwh(nlid.IOData(y, u, 1.0), (1, 1, 1), nlid.Polynomial1D(3),
-        ...               (1, 1, 1), progress=False)
+        ...               (1, 1, 1), max_iter=20, progress=False)
         >>> bool(m.report.fit_percent[0] > 95)
         True
     """
