@@ -23,12 +23,14 @@ Estimation (``nlwh``), the textbook route from the best linear approximation (BL
    G1 is given unit DC gain (unit peak gain when its DC gain is about zero), the BLA's gain goes
    to G2, and a piecewise-linear map of v with the nonlinearity's number of break points (10
    for other nonlinearities) is fitted *through* G2 by linear least squares, ``y ≈ Σ_k c_k
-   G2[φ_k(v)]`` (φ_k the hat functions of the break points). The split with the lowest cost
-   wins; this scores hundreds of splits in seconds;
-3. with the winning split the given nonlinearity is initialised from the range of v and its
-   parameters alone are fitted to y through the fixed G2;
-4. all parameters are refined jointly by Gauss-Newton/LM on the simulation error
-   ``V = mean((y - G2 f(G1 u))²)`` with exact JAX Jacobians through both recursions.
+   G2[φ_k(v)]`` (φ_k the hat functions of the break points); this scores hundreds of splits
+   in seconds;
+3. for each of the ``split_starts`` splits of lowest proxy cost the given nonlinearity is
+   initialised from the range of v and its parameters alone are fitted to y through the fixed
+   G2, then a short joint search (step 4, 10 iterations) is run;
+4. the split whose short search ends lowest goes on: all parameters are refined jointly by
+   Gauss-Newton/LM on the simulation error ``V = mean((y - G2 f(G1 u))²)`` with exact JAX
+   Jacobians through both recursions (``report.iterations`` counts this split's iterations).
 
 With several inputs the split is chosen on the first input (the other inputs' BLA contributions
 are subtracted from y while scoring); then each other input's first block is fitted by an
