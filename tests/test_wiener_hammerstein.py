@@ -59,9 +59,9 @@ def test_noise_free_system_is_recovered_to_rounding() -> None:
 
 
 def test_noisy_record_reaches_the_noise_floor() -> None:
-    d, y0 = _record(N=800, seed=1, noise=0.02)
-    m = nlid.nlwh(d, (2, 2, 1), nlid.PiecewiseLinear(12), (2, 2, 0), max_iter=30,
-                  progress=False)
+    d, y0 = _record(N=600, seed=1, noise=0.02)
+    m = nlid.nlwh(d, (2, 2, 1), nlid.PiecewiseLinear(12), (2, 2, 0), max_iter=20,
+                  split_starts=2, progress=False)
     err = np.asarray(m.simulate(d).y).ravel() - y0
     # Against the noise-free output: below the noise's standard deviation (0.02).
     assert np.sqrt(np.mean(err**2)) < 0.02
@@ -133,7 +133,7 @@ def test_two_inputs_meet_before_the_nonlinearity() -> None:
     y = lfilter(B2, F2, _cubic(0.7 * v))
     d = nlid.IOData(y, u, 1.0)
     m = nlid.nlwh(d, ((2, 1), (2, 1), 1), nlid.Polynomial1D(3), (2, 2, 0), max_iter=40,
-                  progress=False)
+                  split_starts=1, progress=False)
     assert m.nu == 2 and m.first.nu == 2
     assert m.report.fit_percent[0] > 99.0
     np.testing.assert_allclose(np.sort_complex(np.roots(m.second.F)),

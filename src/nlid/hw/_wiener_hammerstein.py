@@ -507,18 +507,10 @@ def nlwh(data: IOData, first_orders: Sequence[Any], nonlinearity: Any,
         if best is None or out[0].cost < best[1][0].cost:
             best = (k, out, nl)
     assert best is not None
-    k_best, (res, full0, fixed, free, chain), nl = best
+    k_best, (res, full0, fixed, free, chain, resume), nl = best
     n_iter, n_fev, history = res.n_iter, res.n_fev, list(res.history)
     if short < max_iter and res.n_iter >= short:  # the winner goes on from where it stopped
-        full = full0.copy()
-        full[free] = res.theta
-        n1p = int(nb1.sum() + nf1.sum())
-        nl = nl.with_theta(full[n1p:n1p + nl.n_params])
-        p2 = n1p + nl.n_params
-        x0 = full[p2 + nb2 + nf2:] if initial_state == "estimate" else None
-        res, full0, fixed, free, chain = _joint_search(
-            data, full[:n1p], nl, full[p2:p2 + nb2], full[p2 + nb2:p2 + nb2 + nf2], nb1, nf1,
-            nk1, nk2, initial_state, search, max_iter - short, progress, x00=x0)
+        res = resume(res.theta, max_iter - short, progress)
         n_iter, n_fev, history = n_iter + res.n_iter, n_fev + res.n_fev, history + list(
             res.history)
     th1 = full0[:int(nb1.sum() + nf1.sum())]
@@ -725,19 +717,19 @@ def wh_chain(nb1: np.ndarray, nf1: np.ndarray, nk1: np.ndarray, fn: Any, n_nl: i
 
 def _joint_search(data: IOData, th1: np.ndarray, nl: StaticNonlinearity, b2: np.ndarray,
                   f2: np.ndarray, nb1: np.ndarray, nf1: np.ndarray, nk1: np.ndarray, nk2: int,
-                  initial_state: str, search: str, max_iter: int, progress: bool,
-                  x00: np.ndarray | None = None
-                  ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, Any]:
+                  initial_state: str, search: str, max_iter: int, progress: bool
+                  ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, Any, Any]:
     """Step 4 of ``nlwh``: all parameters on the simulation error, the gauge held.
 
-    ``x00``: the stacked initial states to start from (zeros if None) with
-    ``initial_state="estimate"``.
+    Returns:
+        ``(result, full0, fixed, free, chain, resume)``: the search's :class:`LSQResult`, the
+        start vector, the gauge mask, the free indices, the simulator and
+        ``resume(theta_free, iterations, progress)``, which goes on from another point.
     """
     nx = sum(block_orders(np.r_[nb1, b2.size], np.r_[nk1, nk2], np.r_[nf1, f2.size], False))
     ne = data.n_experiments
     est = initial_state == "estimate"
-    x0 = np.zeros(ne * nx) if x00 is None else np.asarray(x00, float)
-    full0 = np.concatenate([th1, nl.theta, b2, f2] + ([x0] if est else []))
+    full0 = np.concatenate([th1, nl.theta, b2, f2] + ([np.zeros(ne * nx)] if est else []))
     fixed = np.zeros(full0.size, dtype=bool)
     nb1s = int(nb1.sum())
     fixed[int(np.argmax(np.abs(th1[:nb1s])))] = True
@@ -759,6 +751,10 @@ def _joint_search(data: IOData, th1: np.ndarray, nl: StaticNonlinearity, b2: np.
     lo[th1.size:p2], hi[th1.size:p2] = nl.theta_bounds()
     layout = ResidualLayout(tuple(len(y) for y in data.ys), subject="the simulation",
                             hint=_WH_HINT)
-    res = least_squares(residual, full0[free], method=search, max_iter=max_iter, lower=lo[free],
-                        upper=hi[free], progress=progress, desc="nlwh", layout=layout)
-    return res, full0, fixed, free, chain
+
+    def resume(theta0: Any, iters: int, show: bool) -> Any:
+        """The search from the free parameters ``theta0`` (the same residual and gauge)."""
+        return least_squares(residual, theta0, method=search, max_iter=iters, lower=lo[free],
+                             upper=hi[free], progress=show, desc="nlwh", layout=layout)
+
+    return resume(full0[free], max_iter, progress), full0, fixed, free, chain, resume
