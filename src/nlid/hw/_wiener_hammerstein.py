@@ -749,6 +749,12 @@ def _joint_search(data: IOData, th1: np.ndarray, nl: StaticNonlinearity, b2: np.
 
     lo, hi = np.full(full0.size, -np.inf), np.full(full0.size, np.inf)
     lo[th1.size:p2], hi[th1.size:p2] = nl.theta_bounds()
+    if isinstance(nl, PiecewiseLinear):
+        # A break point pushed beyond the data has almost no gradient, and LM's scaled damping
+        # then lets it run off until its position overflows: cap every segment at 100 times
+        # the start's span of break points.
+        n = nl.n_breakpoints
+        hi[th1.size + 1:th1.size + n] = np.log(100.0 * np.ptp(nl.breakpoints[0]))
     layout = ResidualLayout(tuple(len(y) for y in data.ys), subject="the simulation",
                             hint=_WH_HINT)
 
