@@ -26,7 +26,8 @@ that no training part covers).
 ``state_space()`` (the grey box: its predictor form, Euler steps of Ts/100), EKF, UKF and a
 1,000-particle filter, predicting every sample and correcting every 10th. Each is run with the
 form's own noise and with the noise that ``nlid.tune_noise`` learns on the training part (the
-10-step prediction error, ``correct_every=10``; the particle filter takes the UKF's), and its
+10-step prediction error, ``correct_every=10``; the particle filter's own, by
+``tune_noise(kind="pf")`` with the same 1,000 particles and key), and its
 10-step fit is printed beside the model's free-run simulation fit on the same part.
 
 Usage::
@@ -230,11 +231,11 @@ def filter_scores(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, 
 
     t0 = time.perf_counter()
     tuned = {}
-    for kind in ("ekf", "ukf"):
+    for kind in ("ekf", "ukf", "pf"):
+        opts = ({"n_particles": 1000, "key": jax.random.PRNGKey(0)} if kind == "pf" else {})
         t = nlid.tune_noise(ss_tr, d_tr, kind, "scalar", objective="prediction",
-                            correct_every=10)
+                            correct_every=10, **opts)
         tuned[kind] = dataclasses.replace(ss_te, Q=t.Q, R=t.R, S=t.S)
-    tuned["pf"] = tuned["ukf"]
     row["tune_time"] = time.perf_counter() - t0
     for kind in ("ekf", "ukf", "pf"):
         row[kind] = (fit(ss_te, kind), fit(tuned[kind], kind))

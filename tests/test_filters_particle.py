@@ -196,3 +196,40 @@ def test_gaussian_noise_moments():
     assert abs(np.corrcoef(z[: n // 2], z[n // 2:])[0, 1]) < se
     assert abs(np.corrcoef(z, w)[0, 1]) < se
     assert abs(np.corrcoef(z**2, w**2)[0, 1]) < se
+
+
+def test_roughening_spreads_resampled_copies():
+    # Two states, no process noise, a sharp measurement of the first: resampling keeps copies
+    # of a few particles. Roughening K adds N(0, (K E_j N^(-1/2))²) per coordinate j, E_j the
+    # spread before resampling.
+    def f(x, u):
+        return x
+
+    def h(x, u):
+        return x[:1]
+
+    n, K = 4000, 0.2
+    base = dict(n_particles=n, key=1)
+    plain = nlid.ParticleFilter.gaussian(f, h, np.zeros(2), np.eye(2), np.zeros((2, 2)),
+                                         np.array([[1e-4]]), **base)
+    rough = nlid.ParticleFilter.gaussian(f, h, np.zeros(2), np.eye(2), np.zeros((2, 2)),
+                                         np.array([[1e-4]]), roughening=K, **base)
+    E = np.ptp(np.asarray(plain.particles), axis=0)
+    plain.correct([0.3])
+    rough.correct([0.3])
+    Xp, Xr = np.asarray(plain.particles), np.asarray(rough.particles)
+    assert len(np.unique(Xp[:, 0])) < 0.05 * n  # copies of a few particles
+    assert len(np.unique(Xr[:, 0])) == n  # every copy moved
+    # the same resampled particles plus independent jitter of the stated size
+    jitter = Xr - Xp
+    np.testing.assert_allclose(np.std(jitter, axis=0), K * E * n ** -0.5, rtol=0.05)
+    assert abs(np.mean(jitter[:, 0])) < 4 * K * E[0] * n ** -0.5 / np.sqrt(n)
+    # no resampling, no jitter: the weights carry the correction
+    calm = nlid.ParticleFilter.gaussian(f, h, np.zeros(2), np.eye(2), np.zeros((2, 2)),
+                                        np.array([[100.0]]), roughening=K, **base)
+    X0 = np.asarray(calm.particles)
+    calm.correct([0.3])
+    np.testing.assert_array_equal(np.asarray(calm.particles), X0)
+    with pytest.raises(ValueError, match="'roughening' must be a finite non-negative"):
+        nlid.ParticleFilter.gaussian(f, h, np.zeros(2), np.eye(2), np.zeros((2, 2)),
+                                     np.array([[1e-4]]), roughening=-0.1, **base)

@@ -83,8 +83,8 @@ def test_bad_input():
     y, u = _simulate(50, 7)
     with pytest.raises(ValueError, match="structure"):
         nlid.tune_noise(_form(), (y, u), "ekf", "bogus")
-    with pytest.raises(ValueError, match="kind"):
-        nlid.tune_noise(_form(), (y, u), "pf")
+    with pytest.raises(ValueError, match="'kind' must be 'ekf', 'ukf' or 'pf'"):
+        nlid.tune_noise(_form(), (y, u), "kf")
     with pytest.raises(ValueError, match="objective"):
         nlid.tune_noise(_form(), (y, u), objective="mse")
     with pytest.raises(ValueError, match="too short"):
@@ -164,3 +164,31 @@ def test_singular_recipe_tuned_for_the_ukf():
     # and both near the truth (Q = 0.3, R = 0.1) at N = 3000
     assert abs(ekf.Q[0, 0] / 0.3 - 1) < 0.25 and abs(ekf.R[0, 0] / 0.1 - 1) < 0.25
     assert not ie.finite_differences
+
+
+def test_particle_filter_tuned_without_gradient():
+    """kind="pf": Nelder-Mead on the particle filter's own likelihood estimate (key fixed) on a
+    linear-Gaussian record. The likelihood is flat near its maximum (the ML estimates' own
+    spread at N = 1500 is about 10 %), so the check is by the exact Kalman likelihood: the
+    PF-tuned Q, R lose less than 8 units against the exact ML values (EKF-tuned, exact here;
+    the 400-particle estimate of the likelihood moves its maximiser by a few units),
+    where the start loses hundreds."""
+    y, u = _simulate(1500, 3)
+    exact = nlid.tune_noise(_form(), (y, u), "ekf", "diagonal")
+    ss, info = nlid.tune_noise(_form(), (y, u), "pf", "diagonal", return_info=True,
+                               n_particles=400, key=0)
+    assert info.success and info.final_value < info.initial_value
+
+    def ll(form):
+        return nlid.run_filter(nlid.estimator(form, "ekf"), (y, u)).log_likelihood
+
+    best = ll(exact)
+    assert best - ll(_form()) > 100
+    assert best - ll(ss) < 8.0
+    assert abs(ss.Q[0, 0] / Q_TRUE - 1) < 0.3  # R is the flat direction here (0.29 vs 0.2)
+    again = nlid.tune_noise(_form(), (y, u), "pf", "diagonal", n_particles=400, key=0)
+    np.testing.assert_array_equal(again.Q, ss.Q)  # reproducible from the key
+    # the prediction objective for a PF: the common scale from the PF's likelihood
+    sp = nlid.tune_noise(_form(), (y, u), "pf", "scalar", objective="prediction",
+                         correct_every=2, n_particles=400, key=0)
+    assert np.all(np.linalg.eigvalsh(sp.Q) > 0) and sp.R[0, 0] > 0

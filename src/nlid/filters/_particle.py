@@ -160,6 +160,7 @@ class PFCore:
     estimate: str = "mean"
     circular: tuple[int, ...] = ()
     covariance: bool = True
+    roughening: float = 0.0
 
     kind = "pf"
 
@@ -249,7 +250,16 @@ class PFCore:
         def resample(args_: tuple) -> tuple:
             Xr, _, _ = args_
             idx = resample_indices(sub, w, self.resampling)
-            return Xr[idx], jnp.full((n,), -np.log(n)), jnp.zeros((), jnp.int32)
+            Xn = Xr[idx]
+            if self.roughening:
+                # Roughening (Gordon, Salmond & Smith 1993): resampling leaves copies of few
+                # particles; a jitter of K·E·N^(-1/d) per coordinate (E the coordinate's
+                # spread over the particles before resampling, d = nx) spreads them again, so
+                # a filter with little process noise does not collapse onto one particle.
+                E = jnp.max(Xr, axis=0) - jnp.min(Xr, axis=0)
+                sd = self.roughening * E * n ** (-1.0 / self.nx)
+                Xn = Xn + gaussian_noise(jax.random.fold_in(sub, 1), Xn.shape) * sd
+            return Xn, jnp.full((n,), -np.log(n)), jnp.zeros((), jnp.int32)
 
         X, logw, since = jax.lax.cond(do, resample, lambda a_: a_, (X, logw, since))
         status = jnp.where(good, STATUS_OK, STATUS_LIKELIHOOD).astype(jnp.int32)
@@ -316,6 +326,14 @@ class ParticleFilter:
         initial_particles: optional (N, nx) array used instead of sampling ``N(x0, P0)``.
         covariance: compute the weighted particle covariance at every step (default True;
             ``False`` saves ``N·nx²`` work per step and reports zeros).
+        roughening: the constant ``K`` of roughening after each resampling (default 0, none,
+            as MATLAB): every resampled particle gets Gaussian jitter of standard deviation
+            ``K·E_j·N^(-1/nx)`` in coordinate ``j``, ``E_j`` the spread (max − min) of the
+            particles before resampling (Gordon, Salmond & Smith 1993 suggest ``K ≈ 0.2``).
+            Resampling copies the few heavy particles; with a small process noise (a ``Q``
+            tuned for a Gaussian filter) the copies stay together and the filter follows one
+            trajectory. The jitter is independent of the estimate and uses the correction's
+            key.
         nu: number of inputs (checked when given).
     """
 
@@ -338,6 +356,7 @@ class ParticleFilter:
         measurement_noise: Any = None,
         initial_particles: Any = None,
         covariance: bool = True,
+        roughening: float = 0.0,
         nu: int | None = None,
         _gauss: tuple | None = None,
     ) -> None:
@@ -360,6 +379,7 @@ class ParticleFilter:
         if resampling_policy not in POLICIES:
             raise ValueError(f"'resampling_policy' must be one of {POLICIES}; got "
                              f"{resampling_policy!r}")
+        rough = check_positive(roughening, "roughening", allow_zero=True)
         r = check_positive(min_ess_ratio, "min_ess_ratio")
         if r > 1:
             raise ValueError(f"'min_ess_ratio' must be in (0, 1]; got {min_ess_ratio!r}")
@@ -386,7 +406,7 @@ class ParticleFilter:
             self._R_resid = Rm
             self._core = PFCore(nx, n, None, f, h, lik, Sm is not None, resampling,
                                 resampling_policy, r, int(resampling_interval), estimate, circ,
-                                bool(covariance))
+                                bool(covariance), rough)
             self.ny = ny
         else:
             self._S = None
@@ -399,7 +419,7 @@ class ParticleFilter:
                 self._R_resid = check_cov(measurement_noise, k, "measurement_noise", strict=True)
             self._core = PFCore(nx, n, transition, None, measurement_fn, lik, False, resampling,
                                 resampling_policy, r, int(resampling_interval), estimate, circ,
-                                bool(covariance))
+                                bool(covariance), rough)
             self.ny = None
         key = _as_key(key)
         if initial_particles is not None:

@@ -32,9 +32,11 @@ import numpy as np
 import scipy.optimize as sopt
 
 from ..core._statespace import StateSpaceForm
+from ..data._validation import check_positive
 from ._common import psd_factor
 from ._ekf import EKFParams
 from ._estimator import estimator
+from ._particle import PFParams
 from ._runner import prepare_data
 from ._scan import _scan_impl
 from ._spec import MeasNoise, StateNoise
@@ -54,7 +56,8 @@ class TuneInfo:
         objective: ``"loglik"`` (negative log-likelihood of the innovations) or
             ``"prediction"`` (mean squared output prediction error).
         initial_value, final_value: the objective at the form's noise and at the tuned one.
-        iterations: L-BFGS-B iterations; success, message: the optimiser's verdict.
+        iterations: L-BFGS-B (particle filter: Nelder-Mead) iterations; success, message:
+            the optimiser's verdict.
         n_parameters: free parameters tuned.
         n_corrections: corrections the filter made (measurements due and finite).
         n_skipped: samples whose measurement was due but held NaN (skipped as the filters
@@ -172,6 +175,7 @@ def tune_noise(
     objective: str = "loglik",
     correct_every: int = 1,
     max_iter: int = 100,
+    shrinkage: float = 1e-3,
     return_info: bool = False,
     **options: Any,
 ) -> StateSpaceForm | tuple[StateSpaceForm, TuneInfo]:
@@ -185,13 +189,22 @@ def tune_noise(
     compiled whole-record filter; the optimiser is SciPy's L-BFGS-B. The tuned covariances are
     positive (semi-)definite by construction (see the module notes for the parameterisation).
 
+    ``kind="pf"`` tunes the noise of the particle filter itself (``n_particles`` and ``key``
+    among ``options``): resampling leaves it without a useful derivative, so a Nelder-Mead
+    search runs on the objective with the key fixed (every trial sees the same random
+    numbers), at most ``max_iter`` times the number of parameters evaluations; with
+    ``"prediction"`` the common scale then maximises the particle filter's likelihood
+    estimate. A particle filter needs more process noise than a Gaussian filter of the same
+    model (its particles must cover the model's errors between corrections), so the noise
+    tuned for the UKF can starve it.
+
     Args:
         ss: the :class:`nlid.StateSpaceForm` (its ``Q``, ``R``, ``S`` are the starting point and,
             for ``"scalar"``, ``"Q"`` and ``"R"``, the shape kept).
         data: an :class:`nlid.IOData` (every experiment counts) or a ``(y, u)`` tuple. NaN
             outputs are skipped as the filters skip them; the count is in the info and a
             warning names it.
-        kind: ``"ekf"`` or ``"ukf"``.
+        kind: ``"ekf"``, ``"ukf"`` or ``"pf"`` (see above).
         structure: ``"scalar"`` (one factor times the recipe ``Q`` and one times ``R``),
             ``"diagonal"``, ``"full"`` (Cholesky factors), ``"Q"`` or ``"R"`` (a factor on
             that one only).
@@ -200,6 +213,14 @@ def tune_noise(
             ratio; prefer ``"loglik"`` when the scales matter.
         correct_every: correction period in samples (as for :func:`nlid.run_filter`).
         max_iter: L-BFGS-B iterations.
+        shrinkage: with ``objective="prediction"``, the weight ``w`` of a pull towards the
+            form's own noise: the search minimises ``V(θ)/V(θ₀) + w·mean((θ − θ₀)²)`` in the
+            log-factors ``θ`` (default 1e-3: moving every factor by e costs 0.1 % of the
+            starting error). The prediction error is often flat over decades of ``Q``; without
+            the pull a 0.1 % gain on the training record can shrink ``Q`` 10⁴-fold and predict
+            worse on other records (the Hammerstein-Wiener form of the measured robot arm: a
+            10-step fit of 81.6 % on the other half with its own noise, 77.5 % tuned without
+            it). 0 disables it. The likelihood objective has no pull.
         return_info: also return a :class:`TuneInfo`.
         **options: passed to :func:`nlid.estimator` (``x0``, ``P0``, ``alpha``, ...).
 
@@ -218,14 +239,15 @@ def tune_noise(
     """
     if not isinstance(ss, StateSpaceForm):
         raise TypeError(f"'ss' must be an nlid.StateSpaceForm; got {type(ss).__name__}")
-    if not isinstance(kind, str) or kind.lower() not in ("ekf", "ukf"):
-        raise ValueError(f"'kind' must be 'ekf' or 'ukf'; got {kind!r}")
+    if not isinstance(kind, str) or kind.lower() not in ("ekf", "ukf", "pf"):
+        raise ValueError(f"'kind' must be 'ekf', 'ukf' or 'pf'; got {kind!r}")
     if structure not in _STRUCTURES:
         raise ValueError(f"'structure' must be one of {_STRUCTURES}; got {structure!r}")
     if objective not in _OBJECTIVES:
         raise ValueError(f"'objective' must be one of {_OBJECTIVES}; got {objective!r}")
     if int(correct_every) != correct_every or correct_every < 1:
         raise ValueError(f"'correct_every' must be a positive integer; got {correct_every!r}")
+    shrinkage = check_positive(shrinkage, "shrinkage", allow_zero=True)
     every = int(correct_every)
     filt = estimator(ss, kind.lower(), **options)
     recs = prepare_data(data, ss.nu)
@@ -257,8 +279,9 @@ def tune_noise(
     meas_static = ((spec, tuple(range(ny)), True),)
     rates = ((jnp.asarray(every, jnp.int32), jnp.asarray(0, jnp.int32)),)
     run = partial(_scan_impl, core, meas_static, False, False)
-    jitter = jnp.asarray(filt.jitter)
-    Params = EKFParams if core.kind == "ekf" else UKFParams
+    jitter = jnp.asarray(getattr(filt, "jitter", 0.0))
+    pf = core.kind == "pf"
+    Params = {"ekf": EKFParams, "ukf": UKFParams, "pf": PFParams}[core.kind]
     arrays = [(jnp.asarray(y), jnp.asarray(u)) for y, u, _ in recs]
     n_fin = sum(int(np.sum(np.all(np.isfinite(y), axis=1))) for y, _, _ in recs)
 
@@ -267,7 +290,7 @@ def tune_noise(
         Lq, Lr = par.factors(th)
         Lq, Lr = jnp.exp(scale) * Lq, jnp.exp(scale) * Lr
         snoise, mnoise, _ = _noise_arrays(Lq, Lr, C, ny)
-        params = Params(snoise, mnoise, jitter)
+        params = Params(snoise, mnoise) if pf else Params(snoise, mnoise, jitter)
         nll = jnp.zeros(())
         sse = jnp.zeros(())
         bad = jnp.zeros((), bool)
@@ -330,17 +353,48 @@ def tune_noise(
         v, (g, _) = vg(jnp.asarray(th), zero, objective)
         return v, g
 
-    fun = guarded(fun_theta, lambda th: v_only(jnp.asarray(th), zero, objective))
-    v0 = float(vg(jnp.asarray(par.theta0), zero, objective)[0])
+    v0 = float(v_only(jnp.asarray(par.theta0), zero, objective) if pf
+               else vg(jnp.asarray(par.theta0), zero, objective)[0])
     if not np.isfinite(v0):
         raise ValueError(
             "The filter fails with the form's own noise on this record (divergence or a "
             "non-positive-definite innovation covariance); give a better starting Q, R or P0")
-    opt = sopt.minimize(fun, par.theta0, jac=True, method="L-BFGS-B",
-                        options={"maxiter": int(max_iter)})
-    th = opt.x if float(opt.fun) <= v0 else par.theta0
+    # The prediction error is often flat over decades of Q (between corrections a small Q and
+    # a tiny one predict alike on the training record, not on another): the searched value is
+    # V/V0 + shrinkage·mean((θ − θ0)²), a weak pull towards the form's own noise (in the
+    # log-factors: a factor e costs shrinkage/n of the starting error).
+    th0 = np.asarray(par.theta0, float)
+    w_pen = float(shrinkage) if objective == "prediction" else 0.0
+    v_scale = abs(v0) if objective == "prediction" and v0 != 0 else 1.0
+
+    def penalised(v: float, th: np.ndarray) -> float:
+        return v / v_scale + w_pen * float(np.mean((th - th0) ** 2))
+
+    def fun_pen(th: np.ndarray) -> tuple[float, np.ndarray]:
+        v, g = fun_theta(th)
+        return (float(v) / v_scale + w_pen * float(np.mean((th - th0) ** 2)),
+                np.asarray(g, float) / v_scale + 2.0 * w_pen * (th - th0) / th.size)
+
+    fun = guarded(fun_pen, lambda th: penalised(float(v_only(jnp.asarray(th), zero,
+                                                             objective)), th))
+    if pf:
+        opt = _minimize_without_gradient(
+            lambda th: penalised(float(v_only(jnp.asarray(th), zero, objective)), th),
+            par.theta0, max_iter)
+    else:
+        opt = sopt.minimize(fun, par.theta0, jac=True, method="L-BFGS-B",
+                            options={"maxiter": int(max_iter)})
+    th = opt.x if float(opt.fun) <= penalised(v0, th0) else par.theta0
+    v_end = float(v_only(jnp.asarray(th), zero, objective))
     scale = 0.0
-    if objective == "prediction" and structure in ("scalar", "diagonal", "full"):
+    if pf and objective == "prediction" and structure in ("scalar", "diagonal", "full"):
+        sc = sopt.minimize_scalar(
+            lambda sv: _finite(float(v_only(jnp.asarray(th), jnp.asarray(sv), "loglik"))),
+            bounds=(-3.0, 3.0), method="bounded", options={"maxiter": int(max_iter)})
+        scale = float(sc.x) if sc.fun < _finite(float(v_only(jnp.asarray(th), zero,
+                                                                "loglik"))) else 0.0
+        scale = _keep_prediction(scale, v_end, v_only, th)
+    elif objective == "prediction" and structure in ("scalar", "diagonal", "full"):
         # The prediction error fixes only the ratio of Q to R (exactly so for a linear model);
         # the common scale is then the one that maximises the innovations' likelihood.
         def fun_scale(sv: np.ndarray) -> tuple[Any, Any]:
@@ -353,7 +407,7 @@ def tune_noise(
         so = sopt.minimize(guarded(fun_scale, scale_value), np.zeros(1), jac=True,
                            method="L-BFGS-B",
                            options={"maxiter": int(max_iter)})
-        scale = float(so.x[0])
+        scale = _keep_prediction(float(so.x[0]), v_end, v_only, th)
     Lq, Lr = (np.exp(scale) * np.asarray(a) for a in par.factors(jnp.asarray(th)))
     Q = Lq @ Lq.T
     R = Lr @ Lr.T
@@ -361,7 +415,41 @@ def tune_noise(
     new = dataclasses.replace(ss, Q=0.5 * (Q + Q.T), R=0.5 * (R + R.T), S=S)
     if not return_info:
         return new
-    info = TuneInfo(objective, v0, float(min(opt.fun, v0)), int(opt.nit), bool(opt.success),
+    final = float(v_only(jnp.asarray(th), jnp.asarray(scale), objective))
+    info = TuneInfo(objective, v0, min(final, v0), int(opt.nit), bool(opt.success),
                     str(opt.message), int(th.size), n_corr, n_skip, np.asarray(th),
                     fd_used[0])
     return new, info
+
+
+def _finite(v: float) -> float:
+    """``v``, or a large value where the filter failed (the searches then step back)."""
+    return v if np.isfinite(v) else 1e300
+
+
+def _minimize_without_gradient(fun: Any, theta0: np.ndarray, max_iter: int) -> Any:
+    """Nelder-Mead for the particle filter's objective (see :func:`tune_noise`).
+
+    Resampling makes the particle filter's output piecewise constant in the noise, so it has no
+    useful derivative; with the key fixed (the same random numbers at every trial) the
+    objective is a deterministic function that a simplex search handles. The simplex starts
+    with steps of 1 in the log-factors (a factor e on each).
+    """
+    n = theta0.size
+    simplex = np.vstack([theta0] + [theta0 + np.eye(n)[i] for i in range(n)])
+    return sopt.minimize(lambda th: _finite(fun(th)), theta0, method="Nelder-Mead",
+                         options={"maxiter": int(max_iter) * max(n, 1), "initial_simplex": simplex,
+                                  "xatol": 1e-2, "fatol": 1e-6})
+
+
+def _keep_prediction(scale: float, v_end: float, v_only: Any, th: np.ndarray) -> float:
+    """The common scale, unless it worsens the prediction error it was meant to leave alone.
+
+    For a linear model the prediction error depends on Q/R only, so the scale changes nothing;
+    through a nonlinear model it does, and a likelihood-optimal scale that predicts worse
+    (by more than 0.1 %) is dropped.
+    """
+    if scale == 0.0:
+        return scale
+    v = float(v_only(jnp.asarray(th), jnp.asarray(scale), "prediction"))
+    return scale if np.isfinite(v) and v <= v_end * (1 + 1e-3) else 0.0
