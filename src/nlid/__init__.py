@@ -111,6 +111,8 @@ _LAZY: dict[str, tuple[str, ...]] = {
     "nss._lagged": ("lagged_states",),
     "nss._model": ("NeuralStateSpace",),
     "nss._estimate": ("nlssest",),
+    "nss._encoder_model": ("EncoderStateSpace",),
+    "nss._encoder_estimate": ("nlssest_io",),
     # grey box
     "greybox._model": ("GreyBox", "predictor_form"),
     "greybox._signals": ("Interpolant", "MeasuredOutput"),
@@ -232,6 +234,8 @@ if TYPE_CHECKING:  # what type checkers and editors see; nothing of this runs
     from .nss._lagged import lagged_states as lagged_states
     from .nss._model import NeuralStateSpace as NeuralStateSpace
     from .nss._estimate import nlssest as nlssest
+    from .nss._encoder_model import EncoderStateSpace as EncoderStateSpace
+    from .nss._encoder_estimate import nlssest_io as nlssest_io
 
     # grey box
     from .greybox._model import GreyBox as GreyBox

@@ -553,17 +553,9 @@ class NeuralStateSpace(IdentifiedModel):
             "solver": c.solver, "steps_per_sample": c.steps_per_sample,
             "rtol": float(c.rtol), "atol": float(c.atol),
         }
-        nets = {}
-        for label, net in (("state", c.state_net), ("output", c.output_net)):
-            if net is None:
-                continue
-            nets[label] = {"layers": [int(n) for n in net.layers], "activation": net.activation,
-                           "weights_init": net.weights_init, "bias_init": net.bias_init,
-                           "n_layers": len(net.weights)}
-            for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
-                arrays[f"{label}/W{i}"] = np.asarray(w, dtype=np.float64)
-                arrays[f"{label}/b{i}"] = np.asarray(b, dtype=np.float64)
-        meta["networks"] = nets
+        meta["networks"] = {label: net_state(label, net, arrays)
+                            for label, net in (("state", c.state_net), ("output", c.output_net))
+                            if net is not None}
         meta["has_process_noise"] = self.process_noise is not None
         if self.process_noise is not None:
             arrays["process_noise"] = np.asarray(self.process_noise, dtype=np.float64)
@@ -581,23 +573,8 @@ class NeuralStateSpace(IdentifiedModel):
             return np.array(arrays[key], dtype=np.float64)
 
         st = meta["structure"]
-        nets: dict[str, MLP] = {}
-        for label, spec in meta["networks"].items():
-            n = int(spec["n_layers"])
-            ws = tuple(jnp.asarray(arr(f"{label}/W{i}")) for i in range(n))
-            bs = tuple(jnp.asarray(arr(f"{label}/b{i}")) for i in range(n))
-            layers = [int(v) for v in spec["layers"]]
-            if len(ws) != len(layers) + 1 or len(bs) != len(ws):
-                raise ValueError(f"the file's {label} network has {len(ws)} weight matrices "
-                                 f"for {len(layers)} hidden layers")
-            # Built with throw-away initial weights (key 0), then given the stored ones.
-            net = MLP(layers, str(spec["activation"]), str(spec["weights_init"]),
-                      str(spec["bias_init"]), n_in=int(ws[0].shape[1]),
-                      n_out=int(ws[-1].shape[0]), key=0)
-            if [w.shape for w in net.weights] != [w.shape for w in ws]:
-                raise ValueError(f"the file's {label} network weights have inconsistent shapes")
-            net = eqx.tree_at(lambda m: (m.weights, m.biases), net, (ws, bs))
-            nets[label] = net
+        nets = {label: net_from_state(label, spec, arr)
+                for label, spec in meta["networks"].items()}
         spp = st["steps_per_sample"]
         m = cls(int(st["nx"]), int(st["nu"]), int(st["ny"]), float(arr("Ts")),
                 state_network=nets["state"], output_network=nets.get("output"), key=0,
@@ -797,6 +774,34 @@ def measurement_jacobian(x, u):
             lines.append(f"Sample time: {self.Ts:g} seconds")
         lines.append(f"Number of learnables: {self.n_params}")
         return lines
+
+
+def net_state(label: str, net: MLP, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    """A network's specification for a model file; its weights go into ``arrays``."""
+    for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+        arrays[f"{label}/W{i}"] = np.asarray(w, dtype=np.float64)
+        arrays[f"{label}/b{i}"] = np.asarray(b, dtype=np.float64)
+    return {"layers": [int(n) for n in net.layers], "activation": net.activation,
+            "weights_init": net.weights_init, "bias_init": net.bias_init,
+            "n_layers": len(net.weights)}
+
+
+def net_from_state(label: str, spec: dict[str, Any], arr: Any) -> MLP:
+    """Inverse of :func:`net_state`; ``arr(key)`` returns a stored array (or raises)."""
+    n = int(spec["n_layers"])
+    ws = tuple(jnp.asarray(arr(f"{label}/W{i}")) for i in range(n))
+    bs = tuple(jnp.asarray(arr(f"{label}/b{i}")) for i in range(n))
+    layers = [int(v) for v in spec["layers"]]
+    if len(ws) != len(layers) + 1 or len(bs) != len(ws):
+        raise ValueError(f"the file's {label} network has {len(ws)} weight matrices "
+                         f"for {len(layers)} hidden layers")
+    # Built with throw-away initial weights (key 0), then given the stored ones.
+    net = MLP(layers, str(spec["activation"]), str(spec["weights_init"]),
+              str(spec["bias_init"]), n_in=int(ws[0].shape[1]),
+              n_out=int(ws[-1].shape[0]), key=0)
+    if [w.shape for w in net.weights] != [w.shape for w in ws]:
+        raise ValueError(f"the file's {label} network weights have inconsistent shapes")
+    return eqx.tree_at(lambda m: (m.weights, m.biases), net, (ws, bs))
 
 
 def _export_description(core: NSSCore) -> str:

@@ -1,0 +1,219 @@
+"""Encoder neural state space (``nlid.nlssest_io``) on the cascaded tanks and EMPS benchmarks.
+
+Each benchmark's training record is the only data the fit sees: its last 20 % is the validation
+tail that chooses the weights (and the start); the test record is simulated once at the end. The
+settings below were chosen on the training record's validation tail only. Scores as the
+benchmarks define them (test RMSE of the free run; tanks after 50 samples, EMPS after 20), with
+the encoder window inside the unscored opening samples.
+
+``--torch`` trains the same model with the same loss (the same sections, batches, initial
+weights and Adam settings) in a plain PyTorch loop (float64, CPU, a Python loop over the
+horizon) for a few epochs in the same run, and prints the time per epoch of both.
+
+Data: ``../shared/data`` relative to the project root (or ``$NLID_SHARED_DATA``).
+
+Usage::
+
+    python benchmarks/nss_io.py                   # both benchmarks
+    python benchmarks/nss_io.py --only tanks      # one of them
+    python benchmarks/nss_io.py --torch --only emps --torch-epochs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+import nlid
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Settings per benchmark (chosen on the validation tail of the training record).
+CONFIGS = {
+    "tanks": dict(nx=3, encoder_lags=(20, 20), horizon=50, batch_size=256, epochs=1500,
+                  learning_rate=3e-3, n_starts=3,
+                  networks=((32, 32), (32, 32), (32, 32))),
+    "emps": dict(nx=3, encoder_lags=(20, 20), horizon=50, batch_size=256, epochs=100,
+                 learning_rate=1e-3, n_starts=1, output_integrator=True,
+                 networks=((64, 64), (64, 64), (64, 64))),
+}
+PUBLISHED = {"tanks": "0.191 V grey box; 0.306 V CT neural SS; 0.588 V linear",
+             "emps": "2.64 mm dynoNet; 4.61 mm CT neural SS; 5.53 mm linear"}
+UNIT = {"tanks": (1.0, "V"), "emps": (1e3, "mm")}
+
+
+def data_folder() -> Path:
+    env = os.environ.get("NLID_SHARED_DATA")
+    return Path(env) if env else ROOT.parent / "shared" / "data"
+
+
+def load(bench: str) -> tuple[nlid.IOData, nlid.IOData]:
+    folder = data_folder()
+    if bench == "tanks":
+        return nlid.datasets.cascaded_tanks(folder / "cascaded_tanks")
+    return nlid.datasets.emps(folder / "emps")
+
+
+def fit_kwargs(cfg: dict) -> dict:
+    kw = {k: v for k, v in cfg.items() if k not in ("nx", "networks")}
+    nets = [nlid.MLP(list(n), "tanh") for n in cfg["networks"]]
+    kw.update(state_network=nets[0], output_network=nets[1], encoder_network=nets[2])
+    return kw
+
+
+def run(bench: str, key: int, progress: bool) -> dict:
+    train, test = load(bench)
+    cfg = CONFIGS[bench]
+    t0 = time.perf_counter()
+    m = nlid.nlssest_io(train, cfg["nx"], key=key, progress=progress, **fit_kwargs(cfg))
+    elapsed = time.perf_counter() - t0
+    scale, _ = UNIT[bench]
+    n_val = int(round(0.2 * train.N))
+    tr, va = train[: train.N - n_val], train[train.N - n_val:]
+    k = test.score_from
+    out = {"model": m, "time": elapsed}
+    for label, d in (("train", tr), ("val", va), ("test", test)):
+        y = m.simulate(d).y
+        out[label] = scale * float(nlid.rmse(d.y[k:], y[k:])[0])
+    return out
+
+
+# --------------------------------------------------------------------------- PyTorch
+def torch_epoch_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, epochs: int,
+                     key: int) -> tuple[float, list[float]]:
+    """Seconds per epoch of the same model, loss and batches in a plain PyTorch loop."""
+    import torch
+
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    c = m.core
+    n_val = int(round(0.2 * train.N))
+    y = (train.y[: train.N - n_val] - m.y_mean) / m.y_std
+    u = (train.u[: train.N - n_val] - m.u_mean) / m.u_std
+    Y, U = torch.tensor(y), torch.tensor(u)
+    T, na, nb = cfg["horizon"], c.na, c.nb
+    n = max(na, nb)
+    starts = np.arange(n, len(y) - T + 1)
+    bsz = min(cfg["batch_size"], starts.size)
+    W: dict[str, torch.Tensor] = {}
+    for k in ("A", "B", "C", "E"):
+        W[k] = torch.tensor(np.asarray(getattr(c, k)), requires_grad=True)
+    for label in ("state", "output", "encoder"):
+        net = getattr(c, f"{label}_net")
+        for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+            W[f"{label}W{i}"] = torch.tensor(np.asarray(w), requires_grad=True)
+            W[f"{label}b{i}"] = torch.tensor(np.asarray(b), requires_grad=True)
+    nl = {label: len(getattr(c, f"{label}_net").weights) for label in ("state", "output",
+                                                                       "encoder")}
+
+    def mlp(label: str, z: torch.Tensor) -> torch.Tensor:
+        for i in range(nl[label] - 1):
+            z = torch.tanh(z @ W[f"{label}W{i}"].T + W[f"{label}b{i}"])
+        i = nl[label] - 1
+        return z @ W[f"{label}W{i}"].T + W[f"{label}b{i}"]
+
+    def omap(x: torch.Tensor) -> torch.Tensor:
+        return x @ W["C"].T + mlp("output", x)
+
+    def loss_fn(idx: np.ndarray) -> torch.Tensor:
+        ii = torch.tensor(idx)
+        up = torch.stack([U[ii - nb + j] for j in range(nb)], dim=1).reshape(len(idx), -1)
+        yp = torch.stack([Y[ii - na + j] for j in range(na)], dim=1)
+        w = torch.cat([up, yp.reshape(len(idx), -1)], dim=1)
+        z = w @ W["E"].T + mlp("encoder", w)
+        if c.integrator:
+            z = torch.cat([z[:, : c.nx], z[:, c.nx:] + yp[:, -1]], dim=1)
+        err = 0.0
+        for t in range(T):
+            ut = U[ii + t]
+            x = z[:, : c.nx]
+            yhat = z[:, c.nx:] if c.integrator else omap(x)
+            err = err + ((yhat - Y[ii + t]) ** 2).mean()
+            dx = x @ W["A"].T + ut @ W["B"].T + mlp("state", torch.cat([x, ut], dim=1))
+            if c.integrator:
+                z = z + torch.cat([dx, c.increment_scale * omap(x)], dim=1)
+            else:
+                z = z + dx
+        return err / T
+
+    opt = torch.optim.Adam(list(W.values()), lr=cfg["learning_rate"])
+    rng = np.random.default_rng(key)
+    hist = []
+    t0 = time.perf_counter()
+    for _ in range(epochs):
+        order = rng.permutation(starts)
+        for b in range(starts.size // bsz):
+            opt.zero_grad()
+            loss = loss_fn(order[b * bsz:(b + 1) * bsz])
+            loss.backward()
+            opt.step()
+            hist.append(float(loss.detach()))
+    return (time.perf_counter() - t0) / epochs, hist
+
+
+def nlid_epoch_time(train: nlid.IOData, cfg: dict, epochs: int, key: int) -> float:
+    """Seconds per epoch of nlid's compiled training (compilation excluded: a first run)."""
+    kw = fit_kwargs(cfg)
+    kw.update(n_starts=1, validation_fraction=0.2)
+    nlid.nlssest_io(train, cfg["nx"], key=key, progress=False, **{**kw, "epochs": 1})
+    t0 = time.perf_counter()
+    nlid.nlssest_io(train, cfg["nx"], key=key, progress=False, **{**kw, "epochs": epochs + 1})
+    t1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    nlid.nlssest_io(train, cfg["nx"], key=key, progress=False, **{**kw, "epochs": 1})
+    t_one = time.perf_counter() - t0
+    return (t1 - t_one) / epochs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--only", choices=sorted(CONFIGS))
+    ap.add_argument("--key", type=int, default=0)
+    ap.add_argument("--torch", action="store_true", help="time a PyTorch loop of the same model")
+    ap.add_argument("--torch-epochs", type=int, default=2)
+    ap.add_argument("--skip-fit", action="store_true", help="only the timing comparison")
+    ap.add_argument("--progress", action="store_true")
+    args = ap.parse_args()
+    benches = [args.only] if args.only else sorted(CONFIGS, reverse=True)
+    if not data_folder().is_dir():
+        print(f"benchmark data folder {data_folder()} not found; nothing to run")
+        return
+    rows = []
+    for b in benches:
+        if args.skip_fit:
+            continue
+        r = run(b, args.key, args.progress)
+        rep = r["model"].report
+        best = "" if rep.best_start is None else f", start {rep.best_start} of {len(rep.starts)}"
+        print(f"{b}: trained in {r['time']:.0f} s ({rep.termination}{best})")
+        rows.append((b, r))
+    if rows:
+        print(f"\n| benchmark | train RMSE | val RMSE | test RMSE | fit time | published |")
+        print("|---|---|---|---|---|---|")
+        for b, r in rows:
+            unit = UNIT[b][1]
+            print(f"| {b} | {r['train']:.3f} {unit} | {r['val']:.3f} {unit} | "
+                  f"**{r['test']:.3f} {unit}** | {r['time']:.0f} s | {PUBLISHED[b]} |")
+    if args.torch:
+        print("\n| benchmark | nlid s/epoch | PyTorch s/epoch | ratio |")
+        print("|---|---|---|---|")
+        for b in benches:
+            train, _ = load(b)
+            cfg = CONFIGS[b]
+            kw = fit_kwargs(cfg)
+            m = nlid.nlssest_io(train, cfg["nx"], key=args.key, progress=False,
+                                **{**kw, "epochs": 1, "n_starts": 1})
+            t_torch, _ = torch_epoch_time(m, train, cfg, args.torch_epochs, args.key)
+            t_nlid = nlid_epoch_time(train, cfg, max(2, args.torch_epochs), args.key)
+            print(f"| {b} | {t_nlid:.3f} | {t_torch:.3f} | {t_torch / t_nlid:.1f}x |")
+            if not math.isfinite(t_torch / t_nlid):
+                raise SystemExit("timing failed")
+
+
+if __name__ == "__main__":
+    main()
