@@ -193,7 +193,7 @@ def main() -> None:
         print(f"{b}: trained in {r['time']:.0f} s ({rep.termination}{best})")
         rows.append((b, r))
     if rows:
-        print(f"\n| benchmark | train RMSE | val RMSE | test RMSE | fit time | published |")
+        print("\n| benchmark | train RMSE | val RMSE | test RMSE | fit time | published |")
         print("|---|---|---|---|---|---|")
         for b, r in rows:
             unit = UNIT[b][1]

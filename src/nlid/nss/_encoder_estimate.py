@@ -62,8 +62,8 @@ def _checked(data: Any, arg: str) -> IOData:
     return data
 
 
-def _split(data: IOData, validation: IOData | None, fraction: float, need: int
-           ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+def _split(data: IOData, validation: IOData | None, fraction: float, need: int,
+           n_win: int) -> tuple[list[np.ndarray], ...]:
     """Training and validation experiments (y, u lists); the tails when no record is given."""
     ys, us = list(data.ys), list(data.us)
     if validation is not None:
@@ -73,12 +73,13 @@ def _split(data: IOData, validation: IOData | None, fraction: float, need: int
     ty, tu, vy, vu = [], [], [], []
     for i, (y, u) in enumerate(zip(ys, us, strict=True)):
         n_val = int(round(fraction * y.shape[0]))
-        if n_val < need or y.shape[0] - n_val < need:
+        if n_val <= n_win or y.shape[0] - n_val < need:
             raise ValueError(
                 f"'validation_fraction' = {fraction:g} splits experiment {i} ({y.shape[0]} "
                 f"samples) into {y.shape[0] - n_val} training and {n_val} validation samples; "
-                f"each part needs at least n_window + horizon = {need}: pass validation=... or "
-                "another validation_fraction (0: no validation)")
+                f"expected at least n_window + horizon = {need} training and n_window + 1 = "
+                f"{n_win + 1} validation samples: pass validation=... or another "
+                "validation_fraction (0: no validation)")
         ty.append(y[:-n_val])
         tu.append(u[:-n_val])
         vy.append(y[-n_val:])
@@ -212,7 +213,7 @@ def nlssest_io(
     if validation is None and fraction == 0 and patience is not None:
         raise ValueError("'patience' needs a validation record (validation=... or "
                          "validation_fraction > 0)")
-    ty, tu, vy, vu = _split(data, validation, fraction, need)
+    ty, tu, vy, vu = _split(data, validation, fraction, need, n_win)
     if validation is not None:
         for i, y in enumerate(vy):
             if y.shape[0] <= n_win:

@@ -52,7 +52,7 @@ from ..core._serialize import register
 from ..core._statespace import StateSpaceForm
 from ..data._data import IOData
 from ..data._validation import as_float_array, check_finite, check_positive
-from ._model import _as_key, _count, _names, net_from_state, net_state
+from ._model import _as_key, _names, net_from_state, net_state
 
 __all__ = ["EncoderCore", "EncoderStateSpace", "INTEGRATORS"]
 
@@ -158,11 +158,12 @@ def init_core(nx: int, nu: int, ny: int, na: int, nb: int, key: Any, *,
               substeps: int, time_scale: float) -> EncoderCore:
     """A fresh :class:`EncoderCore` with weights drawn from ``key``.
 
-    The state network's output layer and ``A`` start at zero (the untrained model moves only by
-    ``B u``), so that the first truncated simulations are smooth rather than random dynamics;
+    The state network's output layer, ``A`` and ``B`` start at zero: the untrained model holds
+    the encoded state, so its first truncated simulations are constant outputs (a loss of
+    order one in normalised units) instead of random dynamics that grow over the horizon;
     every other array follows its network's initialiser (Glorot for the matrices).
     """
-    ks = jax.random.split(_as_key(key), 7)
+    ks = jax.random.split(_as_key(key), 5)
     n_states = nx + (ny if integrator else 0)
     nw = nb * nu + na * ny
     f = state_network.build(nx + nu, nx, key=ks[0])
@@ -171,8 +172,8 @@ def init_core(nx: int, nu: int, ny: int, na: int, nb: int, key: Any, *,
     h = output_network.build(nx, ny, key=ks[1])
     g = encoder_network.build(nw, n_states, key=ks[2])
     return EncoderCore(
-        A=jnp.zeros((nx, nx)), B=_glorot(ks[3], nx, nu) if nu else jnp.zeros((nx, 0)),
-        C=_glorot(ks[4], ny, nx), E=_glorot(ks[5], n_states, nw), state_net=f, output_net=h,
+        A=jnp.zeros((nx, nx)), B=jnp.zeros((nx, nu)),
+        C=_glorot(ks[3], ny, nx), E=_glorot(ks[4], n_states, nw), state_net=f, output_net=h,
         encoder_net=g, nx=nx, nu=nu, ny=ny, na=na, nb=nb, integrator=bool(integrator),
         increment_scale=float(increment_scale), continuous=bool(continuous), method=method,
         substeps=int(substeps), time_scale=float(time_scale))
