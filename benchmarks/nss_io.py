@@ -6,9 +6,10 @@ settings below were chosen on the training record's validation tail only. Scores
 benchmarks define them (test RMSE of the free run; tanks after 50 samples, EMPS after 20), with
 the encoder window inside the unscored opening samples.
 
-``--torch`` trains the same model with the same loss (the same sections, batches, initial
-weights and Adam settings) in a plain PyTorch loop (float64, CPU, a Python loop over the
-horizon) for a few epochs in the same run, and prints the time per epoch of both.
+``--torch`` trains the same model with the same loss (the same sections, batch size, weights
+and Adam settings; the loss of one batch is printed by both to show it) in a plain PyTorch loop
+(float64, CPU, one thread, a Python loop over the horizon) for a few epochs in the same run, and
+prints the time per epoch of both (nlid's without compilation).
 
 Data: ``../shared/data`` relative to the project root (or ``$NLID_SHARED_DATA``).
 
@@ -141,6 +142,18 @@ def torch_epoch_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, e
                 z = z + dx
         return err / T
 
+    # The same loss as nlid's on one batch (a check that both loops train the same thing).
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from nlid.nss._encoder_estimate import section_loss
+
+    probe = starts[:: max(1, starts.size // 64)][:64]
+    params, static = eqx.partition(c, eqx.is_inexact_array)
+    same = (float(loss_fn(probe).detach()),
+            float(section_loss(params, static, jnp.asarray(y), jnp.asarray(u),
+                               jnp.asarray(probe), T, float(train.Ts))))
+    print(f"  loss of one batch: PyTorch {same[0]:.12g}, nlid {same[1]:.12g}")
     opt = torch.optim.Adam(list(W.values()), lr=cfg["learning_rate"])
     rng = np.random.default_rng(key)
     hist = []

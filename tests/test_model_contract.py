@@ -70,11 +70,16 @@ def _fitted() -> dict[str, tuple[object, nlid.IOData]]:
                             d.u, 0.1, output_names=["y"], input_names=["u"])
     grey = nlid.predictor_form(nlid.nlgreyest(grey_data, grey0, max_iter=2, progress=False))
     grey.noise_variance = np.array([[0.01]])
+    nss_io = nlid.nlssest_io(d, 2, key=0, encoder_lags=3, horizon=10, epochs=30,
+                             learning_rate=1e-2, batch_size=32,
+                             state_network=nlid.MLP([4]), output_network=nlid.MLP([3]),
+                             encoder_network=nlid.MLP([3], "sigmoid"), progress=False,
+                             name="nss_io")
     return {"nlarx": (narx, d), "nlhw": (hw, d), "oe": (oe, d), "nss": (nss, xy),
-            "greybox": (grey, grey_data)}
+            "greybox": (grey, grey_data), "nss_io": (nss_io, d)}
 
 
-FAMILIES = ["nlarx", "nlhw", "oe", "nss", "greybox"]
+FAMILIES = ["nlarx", "nlhw", "oe", "nss", "greybox", "nss_io"]
 
 
 def _ss(model: object, data: nlid.IOData) -> nlid.StateSpaceForm:
@@ -220,6 +225,7 @@ _STATE_SPACE: dict[str, Callable[..., object]] = {
     "HammersteinWiener": nlid.HammersteinWiener.state_space,
     "PolynomialModel": nlid.PolynomialModel.state_space,
     "NeuralStateSpace": nlid.NeuralStateSpace.state_space,
+    "EncoderStateSpace": nlid.EncoderStateSpace.state_space,
     "GreyBox": nlid.GreyBox.state_space,
 }
 

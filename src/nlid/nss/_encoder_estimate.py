@@ -129,8 +129,9 @@ def nlssest_io(
             both); ``n_window = max(na, nb)`` samples precede every simulation.
         horizon: ``T``, the steps each training section is simulated (default 50).
         batch_size: sections per Adam update (default 256; fewer when there are fewer sections).
-        epochs: passes over all sections. ``None``: ``ceil(20000 / updates per epoch)``
-            bounded to 10..2000 epochs (about 20,000 updates).
+        epochs: passes over all sections. ``None``: ``ceil(5000 / updates per epoch)``
+            bounded to 10..2000 epochs (about 5,000 updates: a 100,000-sample record with
+            the default networks trains in about 13 epochs).
         learning_rate: Adam's initial step.
         schedule: ``"cosine"`` (decay to 1 % of ``learning_rate`` over all updates) or
             ``"constant"``.
@@ -238,7 +239,7 @@ def nlssest_io(
     bsz = min(bsz, n_sec)
     n_batches = n_sec // bsz
     if epochs is None:
-        epochs = int(min(2000, max(10, math.ceil(20000 / n_batches))))
+        epochs = int(min(2000, max(10, math.ceil(5000 / n_batches))))
     epochs = _count(epochs, "epochs", minimum=1)
     n_updates = epochs * n_batches
     Yj, Uj = jnp.asarray(np.concatenate(yn)), jnp.asarray(np.concatenate(un))
