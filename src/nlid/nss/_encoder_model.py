@@ -21,7 +21,6 @@ precede the start of every simulation.
 
 from __future__ import annotations
 
-import copy
 import functools
 from collections.abc import Sequence
 from pathlib import Path
@@ -52,7 +51,18 @@ from ..core._serialize import register
 from ..core._statespace import StateSpaceForm
 from ..data._data import IOData
 from ..data._validation import as_float_array, check_finite, check_positive
-from ._model import _as_key, _names, net_from_state, net_state
+from ._model import (
+    STATE_FCN_SOURCE,
+    _as_key,
+    _names,
+    array_getter,
+    net_from_state,
+    net_state,
+    restore_training_state,
+    state_list,
+    training_state,
+    with_core,
+)
 
 __all__ = ["EncoderCore", "EncoderStateSpace", "INTEGRATORS"]
 
@@ -271,12 +281,7 @@ class EncoderStateSpace(IdentifiedModel):
 
     def with_core(self, core: EncoderCore) -> EncoderStateSpace:
         """A copy of this model with other weights (same structure)."""
-        if jax.tree_util.tree_structure(core) != jax.tree_util.tree_structure(self.core):
-            raise ValueError("'core' must have the same structure as the model's")
-        new = copy.copy(self)
-        new.core = core
-        new.training_history = {k: list(v) for k, v in self.training_history.items()}
-        return new
+        return with_core(self, core)
 
     def _norm_u(self, u: np.ndarray) -> np.ndarray:
         return (u - self.u_mean) / self.u_std
@@ -381,17 +386,7 @@ class EncoderStateSpace(IdentifiedModel):
                 return [np.zeros(self.nx)] * n_exp
             raise ValueError(f"'x0' must be None, 'encoder', 'estimate', 'zero' or an "
                              f"({self.nx},) array; got {x0!r}")
-        if isinstance(x0, (list, tuple)) and len(x0) and np.ndim(x0[0]) == 1:
-            arrs = [as_float_array(a, f"x0[{i}]") for i, a in enumerate(x0)]
-        else:
-            arrs = [as_float_array(x0, "x0")] * n_exp
-        if len(arrs) != n_exp:
-            raise ValueError(f"'x0' must give one state per experiment ({n_exp}); got {len(arrs)}")
-        for a in arrs:
-            if a.shape != (self.nx,):
-                raise ValueError(f"'x0' must have shape ({self.nx},); got {a.shape}")
-            check_finite(a, "x0")
-        return arrs
+        return state_list(x0, self.nx, n_exp)
 
     def predict(self, data: IOData, horizon: Any = 1) -> IOData:
         """k-step-ahead prediction: ``ŷ(t)`` from the outputs up to ``t - k`` and the inputs.
@@ -503,22 +498,13 @@ class EncoderStateSpace(IdentifiedModel):
             arrays[k] = np.asarray(getattr(self, k), dtype=np.float64)
         meta["networks"] = {label: net_state(label, getattr(c, f"{label}_net"), arrays)
                             for label in ("state", "output", "encoder")}
-        meta["has_process_noise"] = self.process_noise is not None
-        if self.process_noise is not None:
-            arrays["process_noise"] = np.asarray(self.process_noise, dtype=np.float64)
-        meta["training_history"] = sorted(self.training_history)
-        for k, v in self.training_history.items():
-            arrays[f"training_history/{k}"] = np.asarray(v, dtype=np.float64).reshape(-1)
+        training_state(self, meta, arrays)
         return meta, arrays
 
     @classmethod
     def _from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray],
                     resolver: Any) -> EncoderStateSpace:
-        def arr(key: str) -> np.ndarray:
-            if key not in arrays:
-                raise ValueError(f"the file is missing the EncoderStateSpace array {key!r}")
-            return np.array(arrays[key], dtype=np.float64)
-
+        arr = array_getter(arrays, cls.__name__)
         st = meta["structure"]
         nets = {label: net_from_state(label, meta["networks"][label], arr)
                 for label in ("state", "output", "encoder")}
@@ -535,9 +521,7 @@ class EncoderStateSpace(IdentifiedModel):
         m = cls(core, float(arr("Ts")), u_mean=arr("u_mean"), u_std=arr("u_std"),
                 y_mean=arr("y_mean"), y_std=arr("y_std"))
         restore_model_meta(m, meta, arrays)
-        m.process_noise = arr("process_noise") if meta.get("has_process_noise") else None
-        m.training_history = {str(k): [float(v) for v in arr(f"training_history/{k}")]
-                              for k in meta.get("training_history", [])}
+        restore_training_state(m, meta, arr)
         return m
 
     def export_python(self, path: str | Path, *, weights: Literal["embed", "npz"] = "embed",
@@ -631,7 +615,7 @@ def _state(z, u):
     f, fx, fu = _field(z, u)
     return z + f, np.eye(NX) + fx, fu
 ''')
-        w.add_source(f'''
+        w.add_source('''
 def _output(z):
     if INTEGRATOR:
         c = np.zeros((NY, NX))
@@ -639,19 +623,9 @@ def _output(z):
         return z[NXD:], c
     y, c = _map(z)
     return y, c
-
-
-def state_fcn(x, u):
-    """State one sample period later, x(k+1) = f(x(k), u(k))."""
-    return _state(*_check(x, u))[0]
-
-
-def state_jacobian(x, u):
-    """(A, B) = (df/dx, df/du) at (x, u)."""
-    _, a, b = _state(*_check(x, u))
-    return a, b
-
-
+''')
+        w.add_source(STATE_FCN_SOURCE)
+        w.add_source(f'''
 def measurement_fcn(x, u):
     """Outputs y = h(x) in the data's units."""
     x, u = _check(x, u)

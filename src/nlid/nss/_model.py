@@ -321,12 +321,7 @@ class NeuralStateSpace(IdentifiedModel):
 
     def with_core(self, core: NSSCore) -> NeuralStateSpace:
         """A copy of this model with other network weights (same structure)."""
-        if jax.tree_util.tree_structure(core) != jax.tree_util.tree_structure(self.core):
-            raise ValueError("'core' must have the same structure as the model's networks")
-        new = copy.copy(self)
-        new.core = core
-        new.training_history = {k: list(v) for k, v in self.training_history.items()}
-        return new
+        return with_core(self, core)
 
     # ------------------------------------------------------------------ simulation
     def _sample_time(self, data_or_u: Any, Ts: float | None) -> float:
@@ -364,17 +359,7 @@ class NeuralStateSpace(IdentifiedModel):
                 return out
             raise ValueError(f"'x0' must be None, 'zero', 'measured', an (nx,) array or a list "
                              f"of them; got {x0!r}")
-        if isinstance(x0, (list, tuple)) and len(x0) and np.ndim(x0[0]) == 1:
-            arrs = [as_float_array(a, f"x0[{i}]") for i, a in enumerate(x0)]
-        else:
-            arrs = [as_float_array(x0, "x0")] * n_exp
-        if len(arrs) != n_exp:
-            raise ValueError(f"'x0' must give one state per experiment ({n_exp}); got {len(arrs)}")
-        for i, a in enumerate(arrs):
-            if a.shape != (self.nx,):
-                raise ValueError(f"'x0' must have shape ({self.nx},); got {a.shape} (entry {i})")
-            check_finite(a, "x0")
-        return arrs
+        return state_list(x0, self.nx, n_exp)
 
     def _estimate_x0(self, data: Any, us: list[np.ndarray], dt: float) -> list[np.ndarray]:
         """Per experiment, the initial state that minimises the simulation error."""
@@ -556,22 +541,13 @@ class NeuralStateSpace(IdentifiedModel):
         meta["networks"] = {label: net_state(label, net, arrays)
                             for label, net in (("state", c.state_net), ("output", c.output_net))
                             if net is not None}
-        meta["has_process_noise"] = self.process_noise is not None
-        if self.process_noise is not None:
-            arrays["process_noise"] = np.asarray(self.process_noise, dtype=np.float64)
-        meta["training_history"] = sorted(self.training_history)
-        for k, v in self.training_history.items():
-            arrays[f"training_history/{k}"] = np.asarray(v, dtype=np.float64).reshape(-1)
+        training_state(self, meta, arrays)
         return meta, arrays
 
     @classmethod
     def _from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray],
                     resolver: Any) -> NeuralStateSpace:
-        def arr(key: str) -> np.ndarray:
-            if key not in arrays:
-                raise ValueError(f"the file is missing the NeuralStateSpace array {key!r}")
-            return np.array(arrays[key], dtype=np.float64)
-
+        arr = array_getter(arrays, cls.__name__)
         st = meta["structure"]
         nets = {label: net_from_state(label, spec, arr)
                 for label, spec in meta["networks"].items()}
@@ -586,9 +562,7 @@ class NeuralStateSpace(IdentifiedModel):
                 input_units=meta["input_units"], output_units=meta["output_units"],
                 name=str(meta["name"]))
         restore_model_meta(m, meta, arrays)
-        m.process_noise = arr("process_noise") if meta.get("has_process_noise") else None
-        m.training_history = {str(k): [float(v) for v in arr(f"training_history/{k}")]
-                              for k in meta.get("training_history", [])}
+        restore_training_state(m, meta, arr)
         return m
 
     def export_python(
@@ -690,18 +664,8 @@ def _output(x, u):
 def _output(x, u):
     return np.zeros(0), np.zeros((0, NX)), np.zeros((0, NU))
 ''')
+        src.append(STATE_FCN_SOURCE)
         src.append('''
-def state_fcn(x, u):
-    """State one sample period later, x(k+1) = f(x(k), u(k))."""
-    return _state(*_check(x, u))[0]
-
-
-def state_jacobian(x, u):
-    """(A, B) = (df/dx, df/du) at (x, u)."""
-    _, a, b = _state(*_check(x, u))
-    return a, b
-
-
 def output_fcn(x, u):
     """The extra outputs H (outputs NX+1..NY)."""
     return _output(*_check(x, u))[0]
@@ -774,6 +738,73 @@ def measurement_jacobian(x, u):
             lines.append(f"Sample time: {self.Ts:g} seconds")
         lines.append(f"Number of learnables: {self.n_params}")
         return lines
+
+
+# The exported state function and its Jacobian, from a module-level ``_state(x, u)`` that
+# returns ``(x_next, df/dx, df/du)`` (both neural state-space families write one).
+STATE_FCN_SOURCE = '''
+def state_fcn(x, u):
+    """State one sample period later, x(k+1) = f(x(k), u(k))."""
+    return _state(*_check(x, u))[0]
+
+
+def state_jacobian(x, u):
+    """(A, B) = (df/dx, df/du) at (x, u)."""
+    _, a, b = _state(*_check(x, u))
+    return a, b
+'''
+
+
+def state_list(x0: Any, nx: int, n_exp: int) -> list[np.ndarray]:
+    """One (nx,) initial state per experiment from an array or a list of them (checked)."""
+    if isinstance(x0, (list, tuple)) and len(x0) and np.ndim(x0[0]) == 1:
+        arrs = [as_float_array(a, f"x0[{i}]") for i, a in enumerate(x0)]
+    else:
+        arrs = [as_float_array(x0, "x0")] * n_exp
+    if len(arrs) != n_exp:
+        raise ValueError(f"'x0' must give one state per experiment ({n_exp}); got {len(arrs)}")
+    for i, a in enumerate(arrs):
+        if a.shape != (nx,):
+            raise ValueError(f"'x0' must have shape ({nx},); got {a.shape} (entry {i})")
+        check_finite(a, "x0")
+    return arrs
+
+
+def with_core(model: Any, core: Any) -> Any:
+    """A copy of a neural state-space ``model`` with another ``core`` of the same structure."""
+    if jax.tree_util.tree_structure(core) != jax.tree_util.tree_structure(model.core):
+        raise ValueError("'core' must have the same structure as the model's networks")
+    new = copy.copy(model)
+    new.core = core
+    new.training_history = {k: list(v) for k, v in model.training_history.items()}
+    return new
+
+
+def training_state(model: Any, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """The process noise and training history of a model into its file's meta and arrays."""
+    meta["has_process_noise"] = model.process_noise is not None
+    if model.process_noise is not None:
+        arrays["process_noise"] = np.asarray(model.process_noise, dtype=np.float64)
+    meta["training_history"] = sorted(model.training_history)
+    for k, v in model.training_history.items():
+        arrays[f"training_history/{k}"] = np.asarray(v, dtype=np.float64).reshape(-1)
+
+
+def restore_training_state(model: Any, meta: dict[str, Any], arr: Any) -> None:
+    """Inverse of :func:`training_state` (``arr`` from :func:`array_getter`)."""
+    model.process_noise = arr("process_noise") if meta.get("has_process_noise") else None
+    model.training_history = {str(k): [float(v) for v in arr(f"training_history/{k}")]
+                              for k in meta.get("training_history", [])}
+
+
+def array_getter(arrays: dict[str, np.ndarray], kind: str) -> Any:
+    """``arr(key)``: a float64 copy of a stored array, or a ValueError naming what is missing."""
+    def arr(key: str) -> np.ndarray:
+        if key not in arrays:
+            raise ValueError(f"the file is missing the {kind} array {key!r}")
+        return np.array(arrays[key], dtype=np.float64)
+
+    return arr
 
 
 def net_state(label: str, net: MLP, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
