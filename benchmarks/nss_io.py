@@ -8,8 +8,9 @@ the encoder window inside the unscored opening samples.
 
 ``--torch`` trains the same model with the same loss (the same sections, batch size, weights
 and Adam settings; the loss of one batch is printed by both to show it) in a plain PyTorch loop
-(float64, CPU, one thread, a Python loop over the horizon) for a few epochs in the same run, and
-prints the time per epoch of both (nlid's without compilation).
+(float64, CPU, one thread, a Python loop over the horizon) in the same run: both time the same
+number of updates (nlid's compiled epoch called on that many batches, after compiling) and the
+table scales them to an epoch.
 
 Data: ``../shared/data`` relative to the project root (or ``$NLID_SHARED_DATA``).
 
@@ -17,13 +18,12 @@ Usage::
 
     python benchmarks/nss_io.py                   # both benchmarks
     python benchmarks/nss_io.py --only tanks      # one of them
-    python benchmarks/nss_io.py --torch --only emps --torch-epochs 2
+    python benchmarks/nss_io.py --torch --skip-fit      # the timing comparison only
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import time
 from pathlib import Path
@@ -36,12 +36,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Settings per benchmark (chosen on the validation tail of the training record).
 CONFIGS = {
-    "tanks": dict(nx=3, encoder_lags=(20, 20), horizon=50, batch_size=256, epochs=1500,
-                  learning_rate=3e-3, n_starts=3,
-                  networks=((32, 32), (32, 32), (32, 32))),
-    "emps": dict(nx=3, encoder_lags=(20, 20), horizon=50, batch_size=256, epochs=100,
-                 learning_rate=1e-3, n_starts=1, output_integrator=True,
-                 networks=((64, 64), (64, 64), (64, 64))),
+    # slow dynamics (time constants of minutes, Ts = 4 s): continuous time with tau = 40 s keeps
+    # the per-sample increments of order 0.1 instead of tiny residuals
+    "tanks": dict(nx=2, encoder_lags=(20, 20), horizon=100, batch_size=32, epochs=300,
+                  learning_rate=2e-3, n_starts=3, continuous=True, method="rk4",
+                  time_scale=40.0, networks=((16, 16), (16, 16), (16, 16))),
+    # position = integral of the velocity: an output integrator, and long sections (2 s) so
+    # that the loss sees the drift of the integrated velocity
+    "emps": dict(nx=2, encoder_lags=(20, 20), horizon=2000, batch_size=16, epochs=2,
+                 learning_rate=2e-3, n_starts=1, output_integrator=True,
+                 networks=((32, 32), (32, 32), (32, 32))),
 }
 PUBLISHED = {"tanks": "0.191 V grey box; 0.306 V CT neural SS; 0.588 V linear",
              "emps": "2.64 mm dynoNet; 4.61 mm CT neural SS; 5.53 mm linear"}
@@ -60,8 +64,11 @@ def load(bench: str) -> tuple[nlid.IOData, nlid.IOData]:
     return nlid.datasets.emps(folder / "emps")
 
 
-def fit_kwargs(cfg: dict) -> dict:
-    kw = {k: v for k, v in cfg.items() if k not in ("nx", "networks")}
+def fit_kwargs(cfg: dict, train: nlid.IOData) -> dict:
+    kw = {k: v for k, v in cfg.items() if k not in ("nx", "networks", "select_on_training")}
+    if cfg.get("select_on_training"):
+        # all of the training record is trained on, and its own free run chooses the weights
+        kw["validation"] = train
     nets = [nlid.MLP(list(n), "tanh") for n in cfg["networks"]]
     kw.update(state_network=nets[0], output_network=nets[1], encoder_network=nets[2])
     return kw
@@ -71,11 +78,11 @@ def run(bench: str, key: int, progress: bool) -> dict:
     train, test = load(bench)
     cfg = CONFIGS[bench]
     t0 = time.perf_counter()
-    m = nlid.nlssest_io(train, cfg["nx"], key=key, progress=progress, **fit_kwargs(cfg))
+    m = nlid.nlssest_io(train, cfg["nx"], key=key, progress=progress, **fit_kwargs(cfg, train))
     elapsed = time.perf_counter() - t0
     scale, _ = UNIT[bench]
-    n_val = int(round(0.2 * train.N))
-    tr, va = train[: train.N - n_val], train[train.N - n_val:]
+    n_val = 0 if cfg.get("select_on_training") else int(round(0.2 * train.N))
+    tr, va = train[: train.N - n_val], train[train.N - n_val:] if n_val else train
     k = test.score_from
     out = {"model": m, "time": elapsed}
     for label, d in (("train", tr), ("val", va), ("test", test)):
@@ -85,21 +92,21 @@ def run(bench: str, key: int, progress: bool) -> dict:
 
 
 # --------------------------------------------------------------------------- PyTorch
-def torch_epoch_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, epochs: int,
-                     key: int) -> tuple[float, list[float]]:
-    """Seconds per epoch of the same model, loss and batches in a plain PyTorch loop."""
+def torch_update_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, n: int,
+                      key: int) -> tuple[float, list[float]]:
+    """Seconds per update of the same model, loss and batch size in a plain PyTorch loop."""
     import torch
+
+    from nlid.nss._encoder_model import INTEGRATORS
 
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     c = m.core
-    n_val = int(round(0.2 * train.N))
-    y = (train.y[: train.N - n_val] - m.y_mean) / m.y_std
-    u = (train.u[: train.N - n_val] - m.u_mean) / m.u_std
+    y = (train.y - m.y_mean) / m.y_std
+    u = (train.u - m.u_mean) / m.u_std
     Y, U = torch.tensor(y), torch.tensor(u)
     T, na, nb = cfg["horizon"], c.na, c.nb
-    n = max(na, nb)
-    starts = np.arange(n, len(y) - T + 1)
+    starts = np.arange(max(na, nb), len(y) - T + 1)
     bsz = min(cfg["batch_size"], starts.size)
     W: dict[str, torch.Tensor] = {}
     for k in ("A", "B", "C", "E"):
@@ -121,6 +128,30 @@ def torch_epoch_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, e
     def omap(x: torch.Tensor) -> torch.Tensor:
         return x @ W["C"].T + mlp("output", x)
 
+    def field(z: torch.Tensor, ut: torch.Tensor) -> torch.Tensor:
+        x = z[:, : c.nx]
+        dx = x @ W["A"].T + ut @ W["B"].T + mlp("state", torch.cat([x, ut], dim=1))
+        if c.integrator:
+            return torch.cat([dx, c.increment_scale * omap(x)], dim=1)
+        return dx
+
+    a_lower, b_rk = INTEGRATORS[c.method]
+
+    def step(z: torch.Tensor, ut: torch.Tensor) -> torch.Tensor:
+        if not c.continuous:
+            return z + field(z, ut)
+        h = float(train.Ts) / c.time_scale / c.substeps
+        for _ in range(c.substeps):
+            ks: list[torch.Tensor] = []
+            for i in range(len(b_rk)):
+                zi = z
+                for j, a in enumerate(a_lower[i - 1] if i else ()):
+                    if a:
+                        zi = zi + a * ks[j]
+                ks.append(h * field(zi, ut))
+            z = z + sum(bi * k for bi, k in zip(b_rk, ks, strict=True))
+        return z
+
     def loss_fn(idx: np.ndarray) -> torch.Tensor:
         ii = torch.tensor(idx)
         up = torch.stack([U[ii - nb + j] for j in range(nb)], dim=1).reshape(len(idx), -1)
@@ -132,14 +163,9 @@ def torch_epoch_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, e
         err = 0.0
         for t in range(T):
             ut = U[ii + t]
-            x = z[:, : c.nx]
-            yhat = z[:, c.nx:] if c.integrator else omap(x)
+            yhat = z[:, c.nx:] if c.integrator else omap(z[:, : c.nx])
             err = err + ((yhat - Y[ii + t]) ** 2).mean()
-            dx = x @ W["A"].T + ut @ W["B"].T + mlp("state", torch.cat([x, ut], dim=1))
-            if c.integrator:
-                z = z + torch.cat([dx, c.increment_scale * omap(x)], dim=1)
-            else:
-                z = z + dx
+            z = step(z, ut)
         return err / T
 
     # The same loss as nlid's on one batch (a check that both loops train the same thing).
@@ -155,32 +181,41 @@ def torch_epoch_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, e
                                jnp.asarray(probe), T, float(train.Ts))))
     print(f"  loss of one batch: PyTorch {same[0]:.12g}, nlid {same[1]:.12g}")
     opt = torch.optim.Adam(list(W.values()), lr=cfg["learning_rate"])
-    rng = np.random.default_rng(key)
+    idx = np.random.default_rng(key).choice(starts, (n, bsz))
     hist = []
     t0 = time.perf_counter()
-    for _ in range(epochs):
-        order = rng.permutation(starts)
-        for b in range(starts.size // bsz):
-            opt.zero_grad()
-            loss = loss_fn(order[b * bsz:(b + 1) * bsz])
-            loss.backward()
-            opt.step()
-            hist.append(float(loss.detach()))
-    return (time.perf_counter() - t0) / epochs, hist
+    for b in range(n):
+        opt.zero_grad()
+        loss = loss_fn(idx[b])
+        loss.backward()
+        opt.step()
+        hist.append(float(loss.detach()))
+    return (time.perf_counter() - t0) / n, hist
 
 
-def nlid_epoch_time(train: nlid.IOData, cfg: dict, epochs: int, key: int) -> float:
-    """Seconds per epoch of nlid's compiled training (compilation excluded: a first run)."""
-    kw = fit_kwargs(cfg)
-    kw.update(n_starts=1, validation_fraction=0.2)
-    nlid.nlssest_io(train, cfg["nx"], key=key, progress=False, **{**kw, "epochs": 1})
+def nlid_update_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, n: int,
+                     key: int) -> float:
+    """Seconds per update of nlid's compiled epoch (``n`` updates, compiled beforehand)."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from nlid.nss._encoder_estimate import _make_epoch
+
+    c = m.core
+    params, static = eqx.partition(c, eqx.is_inexact_array)
+    opt, epoch = _make_epoch(static, ("cosine", cfg["learning_rate"], 10 * n),
+                             min(cfg["batch_size"], train.N), cfg["horizon"], float(train.Ts))
+    Y = jnp.asarray((train.y - m.y_mean) / m.y_std)
+    U = jnp.asarray((train.u - m.u_mean) / m.u_std)
+    starts = np.arange(m.n_window, train.N - cfg["horizon"] + 1)
+    bsz = min(cfg["batch_size"], starts.size)
+    idx = jnp.asarray(np.random.default_rng(key).choice(starts, (n, bsz)).astype(np.int32))
+    state = opt.init(params)
+    jax.block_until_ready(epoch(params, state, Y, U, idx))  # compiles
     t0 = time.perf_counter()
-    nlid.nlssest_io(train, cfg["nx"], key=key, progress=False, **{**kw, "epochs": epochs + 1})
-    t1 = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    nlid.nlssest_io(train, cfg["nx"], key=key, progress=False, **{**kw, "epochs": 1})
-    t_one = time.perf_counter() - t0
-    return (t1 - t_one) / epochs
+    jax.block_until_ready(epoch(params, state, Y, U, idx))
+    return (time.perf_counter() - t0) / n
 
 
 def main() -> None:
@@ -188,7 +223,8 @@ def main() -> None:
     ap.add_argument("--only", choices=sorted(CONFIGS))
     ap.add_argument("--key", type=int, default=0)
     ap.add_argument("--torch", action="store_true", help="time a PyTorch loop of the same model")
-    ap.add_argument("--torch-epochs", type=int, default=2)
+    ap.add_argument("--torch-updates", type=int, default=10,
+                    help="updates timed in each loop (scaled to an epoch)")
     ap.add_argument("--skip-fit", action="store_true", help="only the timing comparison")
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args()
@@ -213,19 +249,21 @@ def main() -> None:
             print(f"| {b} | {r['train']:.3f} {unit} | {r['val']:.3f} {unit} | "
                   f"**{r['test']:.3f} {unit}** | {r['time']:.0f} s | {PUBLISHED[b]} |")
     if args.torch:
-        print("\n| benchmark | nlid s/epoch | PyTorch s/epoch | ratio |")
-        print("|---|---|---|---|")
+        print("\n| benchmark | updates per epoch | nlid s/epoch | PyTorch s/epoch | ratio |")
+        print("|---|---|---|---|---|")
         for b in benches:
             train, _ = load(b)
+            train = train[: train.N - int(round(0.2 * train.N))]  # both loops: the same sections
             cfg = CONFIGS[b]
-            kw = fit_kwargs(cfg)
-            m = nlid.nlssest_io(train, cfg["nx"], key=args.key, progress=False,
-                                **{**kw, "epochs": 1, "n_starts": 1})
-            t_torch, _ = torch_epoch_time(m, train, cfg, args.torch_epochs, args.key)
-            t_nlid = nlid_epoch_time(train, cfg, max(2, args.torch_epochs), args.key)
-            print(f"| {b} | {t_nlid:.3f} | {t_torch:.3f} | {t_torch / t_nlid:.1f}x |")
-            if not math.isfinite(t_torch / t_nlid):
-                raise SystemExit("timing failed")
+            kw = fit_kwargs(cfg, train)
+            kw.update(epochs=1, n_starts=1, validation_fraction=0.0, validation=None)
+            m = nlid.nlssest_io(train, cfg["nx"], key=args.key, progress=False, **kw)
+            n_sec = train.N - cfg["horizon"] + 1 - m.n_window
+            per_epoch = n_sec // min(cfg["batch_size"], n_sec)
+            t_torch, _ = torch_update_time(m, train, cfg, args.torch_updates, args.key)
+            t_nlid = nlid_update_time(m, train, cfg, args.torch_updates, args.key)
+            print(f"| {b} | {per_epoch} | {t_nlid * per_epoch:.2f} | {t_torch * per_epoch:.2f} "
+                  f"| {t_torch / t_nlid:.1f}x |")
 
 
 if __name__ == "__main__":

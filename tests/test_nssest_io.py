@@ -176,3 +176,15 @@ def test_bad_input_names_the_argument() -> None:
         nlid.nlssest_io(d, 2, key=0, encoder_lags=(1, 2, 3), **SMALL)
     with pytest.raises(ValueError, match="'x0'"):
         _fitted().simulate(d.u)
+
+
+def test_k_step_prediction_encodes_the_window_k_samples_back() -> None:
+    m = _fitted()
+    d = _linear_record(40, seed=4)
+    k, t, n = 3, 25, m.n_window
+    p = m.predict(d, horizon=k).y
+    s = t - k + 1  # the window before sample s holds outputs up to t - k
+    short = d[s - n:s + k]
+    want = m.simulate(short).y[n + k - 1]
+    np.testing.assert_allclose(p[t], want, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(p[: n + k - 1], m.simulate(d).y[: n + k - 1])

@@ -158,7 +158,9 @@ class EncoderCore(eqx.Module):
         def body(z, u):
             return self.step(z, u, dt), (z, self.output(z))
 
-        _, (zs, ys) = jax.lax.scan(body, z0, us, unroll=1 if self.continuous else 5)
+        # Unrolling a few steps per loop iteration lets XLA fuse across samples (the steps
+        # are small, fixed-step Euler or RK4 included).
+        _, (zs, ys) = jax.lax.scan(body, z0, us, unroll=5)
         return zs, ys
 
 
