@@ -218,6 +218,19 @@ def nlid_update_time(m: nlid.EncoderStateSpace, train: nlid.IOData, cfg: dict, n
     return (time.perf_counter() - t0) / n
 
 
+def long_record_time(key: int) -> None:
+    """The default budget: ``nlssest_io`` with its defaults on a 100,000-sample record."""
+    train, _ = load("emps")
+    parts = [train[i * 6250:(i + 1) * 6250] for i in range(train.N // 6250)]
+    big = nlid.merge(*(parts * 6)[:16])  # 16 experiments of 6,250 samples: 100,000 samples
+    t0 = time.perf_counter()
+    m = nlid.nlssest_io(big, 2, key=key, output_integrator=True, progress=False)
+    el = time.perf_counter() - t0
+    print(f"\ndefault budget: {big.n_experiments} experiments, {sum(y.shape[0] for y in big.ys)} "
+          f"samples, {len(m.training_history['train_loss'])} epochs "
+          f"({m.report.iterations} updates) in {el:.0f} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", choices=sorted(CONFIGS))
@@ -227,6 +240,8 @@ def main() -> None:
                     help="updates timed in each loop (scaled to an epoch)")
     ap.add_argument("--skip-fit", action="store_true", help="only the timing comparison")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--long", action="store_true",
+                    help="time the default settings on a 100,000-sample record")
     args = ap.parse_args()
     benches = [args.only] if args.only else sorted(CONFIGS, reverse=True)
     if not data_folder().is_dir():

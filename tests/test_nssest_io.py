@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 
 import equinox as eqx
 import jax
@@ -13,6 +14,7 @@ from scipy.signal import lfilter
 
 import nlid
 from nlid.nss._encoder_estimate import section_loss
+from nlid.nss._encoder_model import init_core
 
 SMALL = dict(state_network=nlid.MLP([8]), output_network=nlid.MLP([8]),
              encoder_network=nlid.MLP([8]), progress=False)
@@ -129,8 +131,21 @@ def test_continuous_time_euler_equals_the_discrete_model() -> None:
     a = nlid.nlssest_io(d, 2, key=2, **kw)
     b = nlid.nlssest_io(d, 2, key=2, continuous=True, method="euler", **kw)
     np.testing.assert_allclose(a.simulate(d).y, b.simulate(d).y, rtol=1e-9, atol=1e-12)
-    c = nlid.nlssest_io(d, 2, key=2, continuous=True, method="rk4", substeps=2, **kw)
-    assert c.continuous and np.all(np.isfinite(c.simulate(d).y))
+
+
+def test_rk4_step_of_a_linear_field_is_its_taylor_polynomial() -> None:
+    # an untrained core has a zero state-network output and B = 0: the field is A x
+    core = init_core(2, 1, 1, 2, 2, 0, state_network=nlid.MLP([4]),
+                     output_network=nlid.MLP([4]), encoder_network=nlid.MLP([4]),
+                     integrator=False, increment_scale=1.0, continuous=True, method="rk4",
+                     substeps=2, time_scale=3.0)
+    A = jnp.array([[-0.5, 1.0], [-1.0, -0.2]])
+    core = eqx.tree_at(lambda c: c.A, core, A)
+    x = jnp.array([0.3, -0.7])
+    M = 0.5 * 1.5 / 3.0 * np.asarray(A)  # dt = 1.5, two substeps, tau = 3
+    P = sum(np.linalg.matrix_power(M, k) / math.factorial(k) for k in range(5))
+    want = np.linalg.matrix_power(P, 2) @ np.asarray(x)
+    np.testing.assert_allclose(core.step(x, jnp.zeros(1), 1.5), want, rtol=1e-13)
 
 
 @SHORT
