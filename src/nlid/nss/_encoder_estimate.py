@@ -170,9 +170,10 @@ def nlssest_io(
         >>> from scipy.signal import lfilter
         >>> u = np.random.default_rng(0).uniform(-1, 1, 400)
         >>> d = nlid.IOData(lfilter([0, 0.5], [1, -0.7], u), u, 1.0)
+        >>> net = nlid.MLP([8])
         >>> m = nlid.nlssest_io(d, 2, key=0, encoder_lags=4, horizon=10, epochs=20,
-        ...                     state_network=nlid.MLP([8]), output_network=nlid.MLP([8]),
-        ...                     encoder_network=nlid.MLP([8]), progress=False)
+        ...                     learning_rate=1e-2, batch_size=32, state_network=net,
+        ...                     output_network=net, encoder_network=net, progress=False)
         >>> m.n_window, bool(m.report.fit_percent[0] > 80)
         (4, True)
     """
