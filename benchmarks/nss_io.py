@@ -263,6 +263,8 @@ def main() -> None:
             unit = UNIT[b][1]
             print(f"| {b} | {r['train']:.3f} {unit} | {r['val']:.3f} {unit} | "
                   f"**{r['test']:.3f} {unit}** | {r['time']:.0f} s | {PUBLISHED[b]} |")
+    if args.long:
+        long_record_time(args.key)
     if args.torch:
         print("\n| benchmark | updates per epoch | nlid s/epoch | PyTorch s/epoch | ratio |")
         print("|---|---|---|---|---|")
