@@ -203,3 +203,17 @@ def test_k_step_prediction_encodes_the_window_k_samples_back() -> None:
     want = m.simulate(short).y[n + k - 1]
     np.testing.assert_allclose(p[t], want, rtol=1e-10, atol=1e-12)
     np.testing.assert_array_equal(p[: n + k - 1], m.simulate(d).y[: n + k - 1])
+
+
+@SHORT
+def test_several_experiments_and_channels() -> None:
+    a, b = _linear_record(120, seed=5), _linear_record(90, seed=6)
+    two = [nlid.IOData(np.column_stack([d.y, -d.y]), np.column_stack([d.u, d.u ** 2]), 1.0)
+           for d in (a, b)]
+    data = nlid.merge(*two)
+    m = nlid.nlssest_io(data, 2, key=0, encoder_lags=(2, 3), horizon=8, epochs=2,
+                        batch_size=16, **SMALL)
+    sim = m.simulate(data)
+    assert m.nu == 2 and m.ny == 2 and sim.n_experiments == 2
+    assert [y.shape for y in sim.ys] == [(120, 2), (90, 2)]
+    assert len(m.encode(data)) == 2
