@@ -88,7 +88,8 @@ def make(kind, A, B, C, Q, R, S, x0, P0, **kw):
 
 @pytest.mark.parametrize("kind", ["ekf", "ukf"])
 @pytest.mark.parametrize("correlated", [False, True])
-@pytest.mark.parametrize("sizes", [(1, 1, 1), (3, 2, 1), (6, 3, 2)])
+@pytest.mark.parametrize("sizes", [(1, 1, 1), (3, 2, 1),
+                                   pytest.param((6, 3, 2), marks=pytest.mark.slow)])
 def test_exact_kalman_filter(kind, correlated, sizes):
     n, ny, nu = sizes
     A, B, C, Q, R, S = random_system(n, ny, nu, seed=n, correlated=correlated)

@@ -59,6 +59,7 @@ def test_loss_gradient_matches_finite_differences() -> None:
     U = jnp.asarray(m._norm_u(d.u))
     idx = jnp.array([3, 10, 40, 70])
 
+    @jax.jit  # one compile for the twelve differences below
     def loss(p):
         return section_loss(p, static, Y, U, idx, 6, 1.0)
 
