@@ -60,7 +60,14 @@ def test_no_machine_paths() -> None:
         assert "/work/" not in text and "/tmp/" not in text, f"{p.name} holds a local path"
 
 
-@pytest.mark.parametrize("path", FILES, ids=[p.name for p in FILES])
+# Guides whose snippets fit and filter for a minute or more run in the slow set; the others,
+# the README included, run by default.
+SLOW_DOCS = {"estimators.md", "index.md", "hammerstein_wiener.md", "narx.md",
+             "saving_and_cli.md", "neural_state_space.md"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_DOCS
+                                  else p for p in FILES], ids=[p.name for p in FILES])
 def test_snippets_run(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     blocks = python_blocks(path.read_text(encoding="utf-8"))
     runnable = [(line, code) for line, code, skipped in blocks if not skipped]

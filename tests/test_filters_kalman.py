@@ -132,7 +132,7 @@ def test_ukf_alpha_one_exact():
     assert abs(res.log_likelihood - ll) < 1e-9 * abs(ll)
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+@pytest.mark.parametrize("kind", ["ekf", pytest.param("ukf", marks=pytest.mark.slow)])
 def test_online_api_matches_run(kind):
     A, B, C, Q, R, S = random_system(3, 2, 1, seed=5, correlated=True)
     y, u = simulate(A, B, C, Q, R, S, 40, seed=5)

@@ -126,6 +126,7 @@ def test_multi_start_chooses_the_lowest_validation_error() -> None:
 
 
 @SHORT
+@pytest.mark.slow
 def test_continuous_time_euler_equals_the_discrete_model() -> None:
     d = _linear_record(150)
     kw = dict(encoder_lags=3, horizon=8, epochs=2, batch_size=16, **SMALL)

@@ -58,6 +58,7 @@ def test_noise_free_system_is_recovered_to_rounding() -> None:
     assert m.gauge_fixed is not None and m.gauge_fixed.sum() == 2
 
 
+@pytest.mark.slow
 def test_noisy_record_reaches_the_noise_floor() -> None:
     d, y0 = _record(N=600, seed=1, noise=0.02)
     m = nlid.nlwh(d, (2, 2, 1), nlid.PiecewiseLinear(12), (2, 2, 0), max_iter=20,
