@@ -224,6 +224,7 @@ def _clustered_input_data():
     return nlid.IOData(y, u, 1.0)
 
 
+@pytest.mark.slow
 def test_breakpoint_starts_find_the_clustered_nonlinearity():
     d = _clustered_input_data()
     m = nlid.nlhw(d, (2, 2, 1), nlid.PiecewiseLinear(6), nlid.PiecewiseLinear(6), progress=False)

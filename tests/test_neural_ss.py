@@ -133,6 +133,7 @@ def test_continuous_foh_matches_matrix_exponential(linear_ct):
     np.testing.assert_allclose(xs, np.array(ref), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_initial_states_and_multi_experiment(seed_model):
     rng = np.random.default_rng(2)
     ys = [rng.normal(size=(12, 15)), rng.normal(size=(9, 15))]

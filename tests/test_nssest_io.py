@@ -106,6 +106,7 @@ def test_save_load_round_trip_and_export(tmp_path) -> None:
 
 
 @SHORT
+@pytest.mark.slow
 def test_determinism_from_key() -> None:
     d = _linear_record(150)
     kw = dict(encoder_lags=3, horizon=8, epochs=3, batch_size=16, **SMALL)

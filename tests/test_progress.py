@@ -70,6 +70,7 @@ def test_search_bars_follow_the_rule(method: str, monkeypatch: pytest.MonkeyPatc
         assert ("\r" in stream.getvalue()) is drawn, (method, progress)
 
 
+@pytest.mark.slow
 def test_estimators_write_no_carriage_returns_into_a_pipe() -> None:
     # A fresh process whose standard error is a pipe, the bars asked for (nlarx's default).
     code = (
