@@ -301,6 +301,11 @@ def test_first_order_hold_form_matches_closed_form_and_filters_as_simulation(ste
     np.testing.assert_allclose(np.asarray(res.outputs)[:, 0], y[:, 0], rtol=0, atol=1e-6)
     zoh = exact_first_order(steps, T)  # the zero-order hold's response differs visibly
     assert np.max(np.abs(zoh - y[:, 0])) > 0.05
+    # the fixed-step method's own substeps are used, also when the model's solver is that method
+    coarse = m.state_space(Ts=T, Q=1e-4, method="rk4", substeps=1)
+    fine = m.state_space(Ts=T, Q=1e-4, method="rk4", substeps=50)
+    z = (jnp.array([x0, u0]), jnp.array([u1]))
+    assert abs(float(fine.f(*z)[0]) - exact) < 1e-9 < abs(float(coarse.f(*z)[0]) - exact)
     # zero-order hold on request: the model's states, the input held
     assert m.state_space(Ts=T, Q=1e-4, input_hold="zoh").nx == 1
     with pytest.raises(ValueError, match="'input_hold' must be"):

@@ -372,7 +372,7 @@ def tune_noise(
 
     def fun_pen(th: np.ndarray) -> tuple[float, np.ndarray]:
         v, g = fun_theta(th)
-        return (float(v) / v_scale + w_pen * float(np.mean((th - th0) ** 2)),
+        return (penalised(float(v), th),
                 np.asarray(g, float) / v_scale + 2.0 * w_pen * (th - th0) / th.size)
 
     fun = guarded(fun_pen, lambda th: penalised(float(v_only(jnp.asarray(th), zero,

@@ -694,10 +694,11 @@ class GreyBox(IdentifiedModel):
         if (method in ("euler", "rk4") and self.Ts == 0) or foh:
             # A fixed-step copy of the core (smooth in x: the unscented and particle filters
             # see no step-size decisions), or the model's solver with the chosen hold.
-            step = method if method in ("euler", "rk4") else core.solver
-            ode = _Core(core.fn, core.nx, core.nu, core.ny, core.layout, 0.0, step,
-                        core.rtol, core.atol, int(substeps) if step != core.solver
-                        else core.substeps, hold, core.max_steps, None, core.gain_method)
+            fixed = method in ("euler", "rk4")
+            ode = _Core(core.fn, core.nx, core.nu, core.ny, core.layout, 0.0,
+                        method if fixed else core.solver, core.rtol, core.atol,
+                        int(substeps) if fixed else core.substeps, hold, core.max_steps, None,
+                        core.gain_method)
         else:
             ode = core
 

@@ -693,8 +693,8 @@ def nlhw(data: IOData, orders: Sequence[Any],
                 _random_start(fout, np.asarray(z_all), k_out, placements[0],
                               target=None if output_given else np.asarray(y_all)))
             won = "random"
-        m = _assemble(data, best, won, tried, lin0.nx, nb, nk, integrator, initial_state,
-                      search, name)
+        m = _assemble(data, best, won, tried, lin0.nx, n_lin, nb, nk, integrator,
+                      initial_state, search, name)
         v = None if validation is None else validation_cost(m, validation)[0]
         return m, StartRecord(i, float(best[-1].cost), v,
                               tuple(float(f) for f in m.report.fit_percent))
@@ -713,14 +713,12 @@ def nlhw(data: IOData, orders: Sequence[Any],
 
 
 def _assemble(data: IOData, best: tuple[Any, ...], won: str, tried: list[tuple[str, float]],
-              nxl: int, nb: np.ndarray, nk: np.ndarray, integrator: bool, initial_state: str,
-              search: str, name: str) -> HammersteinWiener:
+              nxl: int, n_lin: int, nb: np.ndarray, nk: np.ndarray, integrator: bool,
+              initial_state: str, search: str, name: str) -> HammersteinWiener:
     """The model and its report from one start's joint search (see ``_joint_search``)."""
     fin, fout, full0, fixed, free, chain, res = best
     n_in = fin.n_params
     nkv, nbv = int(nk[0]), int(nb[0])
-    n_lin = int(full0.size - n_in - fout.n_params
-                - (data.n_experiments * nxl if initial_state == "estimate" else 0))
     n_head = n_in + n_lin + fout.n_params
     ne = data.n_experiments
     us = [jnp.asarray(u[:, 0]) for u in data.us]
