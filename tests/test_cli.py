@@ -17,9 +17,9 @@ LABELS = {"narx": "Nonlinear ARX (wavelet network)", "hw": "Hammerstein-Wiener [
           "nss": "Neural state space (14 lagged states)", "greybox": "Grey box, predictor form"}
 
 
-# Two families in the default run (the report, the figures and the summary are built by the
+# One family in the default run (the report, the figures and the summary are built by the
 # same code for each); all four, as `nlid demo --quick` runs them, in the slow run.
-@pytest.mark.parametrize("models", [("narx", "hw"),
+@pytest.mark.parametrize("models", [("hw",),
                                     pytest.param(("narx", "hw", "nss", "greybox"),
                                                  marks=pytest.mark.slow)])
 def test_quick_demo_end_to_end(tmp_path, capsys, models):

@@ -49,6 +49,7 @@ def _val_data(csv: Path) -> nlid.IOData:
     return nlid.IOData.from_csv(csv, outputs=["yVal"], inputs=["uVal"], Ts="Ts")
 
 
+@pytest.mark.slow
 def test_fit_hw_then_filter_file(tanks_csv, hw_file, filtered):
     m = nlid.load(hw_file)
     assert isinstance(m, nlid.HammersteinWiener)
@@ -96,7 +97,8 @@ class _Terminal(io.StringIO):
         return True
 
 
-@pytest.mark.parametrize("kind, quiet", [("arx", False), ("oe", False), ("oe", True)])
+@pytest.mark.parametrize("kind, quiet", [("arx", False), ("oe", False),
+                                         pytest.param("oe", True, marks=pytest.mark.slow)])
 def test_fit_linear_and_filter(kind, quiet, tanks_csv, tmp_path, capsys, monkeypatch):
     path = tmp_path / f"{kind}.nlid"
     tty, captured = _Terminal(), sys.stderr

@@ -63,7 +63,8 @@ def test_no_machine_paths() -> None:
 # Guides whose snippets fit and filter for a minute or more run in the slow set; the others,
 # the README included, run by default.
 SLOW_DOCS = {"estimators.md", "index.md", "hammerstein_wiener.md", "narx.md",
-             "saving_and_cli.md", "neural_state_space.md"}
+             "saving_and_cli.md", "neural_state_space.md", "nss_io.md", "grey_box.md",
+             "wiener_hammerstein.md", "sweeps.md"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_DOCS

@@ -106,7 +106,7 @@ def _assert_equal_runs(got, ref, kind: str) -> None:
 
 
 @pytest.mark.parametrize(("name", "kind"), [
-    ("oe", "ekf"), ("oe", "ukf"), ("narx", "ukf"),
+    ("oe", "ekf"), ("oe", "ukf"), pytest.param("narx", "ukf", marks=pytest.mark.slow),
     pytest.param("narx", "ekf", marks=pytest.mark.slow),
     pytest.param("arm", "ekf", marks=pytest.mark.slow),
     pytest.param("arx", "ekf", marks=pytest.mark.slow),

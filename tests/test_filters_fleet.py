@@ -42,7 +42,7 @@ def fleet_case():
     return forms, data
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
+@pytest.mark.parametrize("kind", ["ekf", "ukf", pytest.param("pf", marks=pytest.mark.slow)])
 def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
     forms, data = fleet_case
     opts = {"n_particles": 64} if kind == "pf" else {}
@@ -61,7 +61,7 @@ def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
     assert np.abs(res[0].states - res[1].states).max() > 1e-3
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
+@pytest.mark.parametrize("kind", ["ekf", "ukf", pytest.param("pf", marks=pytest.mark.slow)])
 def test_fleet_step_equals_unit_steps(fleet_case, kind):
     forms, data = fleet_case
     opts = {"n_particles": 32} if kind == "pf" else {}
@@ -154,6 +154,7 @@ def test_fleet_data_errors(fleet_case):
     assert res[2].states.shape == (50, 2)
 
 
+@pytest.mark.slow
 def test_fleet_summaries_of_unequal_records(fleet_case):
     forms, data = fleet_case
     fleet = nlid.estimator(forms, "ekf")

@@ -180,7 +180,7 @@ def test_online_results_are_copies_and_setters_keep_the_stored_measurement(kind)
                                atol=1e-12)
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+@pytest.mark.parametrize("kind", ["ekf", pytest.param("ukf", marks=pytest.mark.slow)])
 def test_blocked_run_matches_the_general_scan(kind):
     # correct_every=M uses the blocked runner; a Measurement list the general scan.
     A, B, C, Q, R, S = random_system(5, 1, 1, seed=7, correlated=False)
@@ -429,7 +429,7 @@ def _textbook_ut_update(h, x, P, R, alpha, beta, kappa):
     return K, P - K @ Pyy @ K.T
 
 
-@pytest.mark.parametrize("alpha", [1.0, 1e-3])
+@pytest.mark.parametrize("alpha", [pytest.param(1.0, marks=pytest.mark.slow), 1e-3])
 def test_ukf_scalar_update_square_root(alpha):
     # The scalar-measurement factor update (Potter's form, no QR) against the textbook
     # covariance update, for a nonlinear h whose second differences matter.

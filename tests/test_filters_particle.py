@@ -198,6 +198,7 @@ def test_gaussian_noise_moments():
     assert abs(np.corrcoef(z**2, w**2)[0, 1]) < se
 
 
+@pytest.mark.slow
 def test_roughening_spreads_resampled_copies():
     # Two states, no process noise, a sharp measurement of the first: resampling keeps copies
     # of a few particles. Roughening K adds N(0, (K E_j N^(-1/2))²) per coordinate j, E_j the

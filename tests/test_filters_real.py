@@ -56,6 +56,7 @@ def test_narx_tuned_noise_beats_simulation(narx_form, narx_model, halves):
     assert after.fit_percent[0] > before.fit_percent[0] - 1.0
 
 
+@pytest.mark.slow
 def test_hw_filter_from_the_prior_at_least_simulation(halves):
     """The Hammerstein-Wiener form's EKF, started from the model's state prior, predicts the
     held-out half 10 steps ahead at least as well as the free run from the best initial state

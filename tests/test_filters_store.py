@@ -17,7 +17,8 @@ def case():
     return nlid.arx(nlid.IOData(y[400:], u[400:], 0.1), (1, 1, 1)).state_space(), d, y, u
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
+@pytest.mark.parametrize("kind", ["ekf"] + [pytest.param(k, marks=pytest.mark.slow)
+                                             for k in ("ukf", "pf")])
 def test_summary_equals_the_whole_record_run(case, kind):
     ss, d, _, _ = case
     filt = nlid.estimator(ss, kind, **({"n_particles": 50} if kind == "pf" else {}))
@@ -36,6 +37,7 @@ def test_summary_equals_the_whole_record_run(case, kind):
     assert s.n_corrected.tolist() == [int(full.corrected.sum())]
 
 
+@pytest.mark.slow
 def test_stream_of_chunks_of_any_size(case):
     ss, d, y, u = case
     filt = nlid.estimator(ss, "ekf")

@@ -148,6 +148,7 @@ def _two_state_data(n, seed):
     return y, u
 
 
+@pytest.mark.slow
 def test_singular_recipe_tuned_for_the_ukf():
     """A rank-1 recipe Q (as K Λ Kᵀ) tuned through the square-root UKF reaches the EKF's optimum.
 
@@ -166,6 +167,7 @@ def test_singular_recipe_tuned_for_the_ukf():
     assert not ie.finite_differences
 
 
+@pytest.mark.slow
 def test_particle_filter_tuning_runs_and_reproduces():
     y, u = _simulate(200, 5)
     ss, info = nlid.tune_noise(_form(), (y, u), "pf", "diagonal", return_info=True,

@@ -85,6 +85,7 @@ def test_band_limited_hold_reproduces_a_smooth_input():
     assert errs["foh"] > 100 * errs["bl"] and errs["zoh"] > 100 * errs["bl"], errs
 
 
+@pytest.mark.slow
 def test_band_limited_hold_in_k_step_prediction():
     # With K = 0 the predictor form's k-step prediction is the simulation: the k-step runs must
     # see the same band-limited input windows as the simulation.

@@ -156,6 +156,7 @@ def _assert_same(m, m2, data, ss_kw) -> None:
 
 
 # --------------------------------------------------------------------------- save / load
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["est", "pred"])
 def test_estimated_round_trip_is_exact(kind, tmp_path):
     m = _estimated()[kind]
@@ -178,6 +179,7 @@ def test_estimated_round_trip_is_exact(kind, tmp_path):
             np.testing.assert_array_equal(a[k], b[k])
 
 
+@pytest.mark.slow
 def test_nlid_models_load_without_allowing_functions(tmp_path):
     u = np.sin(np.linspace(0, 3, 12))[:, None]
     d = nlid.IOData([u * 2.0, u * 3.0], [u, -u], 0.01, input_names=["Torque"],
@@ -309,6 +311,7 @@ def _reference(ss: nlid.StateSpaceForm, points) -> list[dict[str, np.ndarray]]:
     return [{k: v[i] for k, v in res.items()} for i in range(len(points))]
 
 
+@pytest.mark.slow
 def test_export_python_matches_jax_without_jax(tmp_path):
     rng = np.random.default_rng(5)
     ra = robot_arm(predictor=True, K=np.array([0.0, 0.1, 2.0, 1.0, -0.5]))

@@ -156,6 +156,7 @@ def test_bad_input():
                                nlid.UnitGain())
 
 
+@pytest.mark.slow
 def test_initial_state_estimate_and_integrator():
     rng = np.random.default_rng(9)
     N = 300
@@ -193,6 +194,7 @@ def test_robot_arm_workflow_of_the_seed():
     assert res.fit_percent[0] > 75.0
 
 
+@pytest.mark.slow
 def test_network_output_nonlinearity_in_nlhw():
     r = np.random.default_rng(10)
     u = r.uniform(-2, 2, 300)

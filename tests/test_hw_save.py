@@ -93,7 +93,7 @@ def _assert_same_model(m, m2, data) -> None:
         np.testing.assert_array_equal(np.asarray(ss2.h(x, u)), np.asarray(ss.h(x, u)))
 
 
-@pytest.mark.parametrize("kind", ["arx", "oe", "hw"])
+@pytest.mark.parametrize("kind", [pytest.param("arx", marks=pytest.mark.slow), "oe", "hw"])
 def test_round_trip_is_exact(kind, tmp_path):
     m = _models()[kind]
     data = _two_input_data() if kind == "arx" else _system_data()
@@ -231,6 +231,7 @@ def _reference(ss: nlid.StateSpaceForm, points) -> list[dict[str, np.ndarray]]:
     return [{k: v[i] for k, v in res.items()} for i in range(len(points))]
 
 
+@pytest.mark.slow
 def test_export_python_matches_jax_without_jax(tmp_path):
     models = dict(_models())
     for name in ("saturation", "deadzone", "poly"):
@@ -300,6 +301,7 @@ def test_export_python_and_save_errors(tmp_path):
         _models()["arx"].export_python(tmp_path / "model.txt")
 
 
+@pytest.mark.slow
 def test_state_space_forms_of_linear_and_hw_models_save_exactly(tmp_path):
     rng = np.random.default_rng(3)
     u = rng.normal(size=300)

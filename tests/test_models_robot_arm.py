@@ -61,6 +61,7 @@ def test_plus_30_percent_on_all_is_unphysical_and_reported(data):
         m.simulate(e10)
 
 
+@pytest.mark.slow
 def test_recovery_from_perturbed_start(data):
     e10, v10, truth = data
     tp = truth["parameters"]
@@ -131,7 +132,8 @@ def test_predictor_form_improves_one_step_fit(data):
     np.testing.assert_allclose(ss.R, pm.noise_variance)
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", pytest.param("pf", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
 def test_filters_ten_step_ahead_on_validation(data, kind):
     _, v10, truth = data
     m = nlid.models.robot_arm(values=truth["parameters"], input_hold="zoh",
@@ -144,6 +146,7 @@ def test_filters_ten_step_ahead_on_validation(data, kind):
     assert res.fit_percent[0] > 99.0
 
 
+@pytest.mark.slow
 def test_jacobian_through_dopri5_matches_finite_differences(data):
     # Forward-mode derivatives through the adaptive solver. With a tight tolerance they agree
     # with central differences to ~1e-7; at rtol 1e-3 they differ by up to ~10 % on this stiff

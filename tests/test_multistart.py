@@ -209,6 +209,7 @@ def _hw_data():
     return nlid.IOData(y, u, 0.1)
 
 
+@pytest.mark.slow
 def test_nlhw_multistart_chooses_lowest_cost_and_reproduces():
     d = _hw_data()
     kw = dict(max_iter=4, progress=False, estimate_process_noise=False,

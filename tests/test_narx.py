@@ -159,6 +159,7 @@ def test_state_space_form_reproduces_simulation_and_noise(wavelet_model, val):
         x = np.asarray(f(x, u))
 
 
+@pytest.mark.slow
 def test_multi_experiment_estimation(est):
     d = nlid.merge(est[:300], make_data(n=250, seed=5))
     m = nlid.nlarx(d, structure(), nlid.LinearFcn(), focus="simulation", search="lm",
@@ -194,6 +195,7 @@ def test_compare_with_prediction_horizon_and_plot(wavelet_model, val):
     plt.close(fig)
 
 
+@pytest.mark.slow
 def test_other_output_functions_and_custom_regressor(est, val):
     regs = [nlid.LinearRegressor(["y", "u"], [1, 2]),
             nlid.CustomRegressor(["y"], [1], lambda y: y**3, name="cube")]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import nlid
 
@@ -38,6 +39,7 @@ def test_simulation_focus_recovers_self_limiting_system():
     assert _fit(x, m.simulate(data).y[:, 0]) > 60.0
 
 
+@pytest.mark.slow
 def test_robot_arm_default_call_accuracy(robot_arm_real: nlid.IOData):
     """The documented robot-arm call with default options (two estimations, ~15 s of CPU)."""
     est = robot_arm_real

@@ -96,7 +96,8 @@ def _assert_same(m, m2, data) -> None:
         np.testing.assert_array_equal(np.asarray(ss2.h(x, u)), np.asarray(ss.h(x, u)))
 
 
-@pytest.mark.parametrize("kind", ["trained", "plain", "feed", "cont", "adapt"])
+@pytest.mark.parametrize("kind", ["plain", "feed"] + [pytest.param(k, marks=pytest.mark.slow)
+                                     for k in ("trained", "cont", "adapt")])
 def test_round_trip_is_exact(kind, tmp_path):
     m = _models()[kind]
     path = m.save(tmp_path / f"{kind}.nlid")
@@ -112,6 +113,7 @@ def test_round_trip_is_exact(kind, tmp_path):
             np.testing.assert_array_equal(a[k], b[k])
 
 
+@pytest.mark.slow
 def test_export_of_loaded_model_is_identical(tmp_path):
     for kind in ("trained", "cont"):
         m = _models()[kind]
@@ -143,6 +145,7 @@ def _hand_h(x, u):
     return x[:1] ** 2
 
 
+@pytest.mark.slow
 def test_state_space_form_from_model_round_trips(tmp_path):
     m = _models()["trained"]
     ss = m.state_space(R=np.diag([0.01, 0.02, 0.03]), x0=np.array([0.1, 0.2]), P0=np.eye(2))

@@ -117,6 +117,7 @@ def test_determinism_from_key() -> None:
     assert a.training_history != c.training_history
 
 
+@pytest.mark.slow
 @SHORT
 def test_multi_start_chooses_the_lowest_validation_error() -> None:
     d = _linear_record(150)
@@ -151,6 +152,7 @@ def test_rk4_step_of_a_linear_field_is_its_taylor_polynomial() -> None:
     np.testing.assert_allclose(core.step(x, jnp.zeros(1), 1.5), want, rtol=1e-13)
 
 
+@pytest.mark.slow
 @SHORT
 def test_output_integrator_holds_the_output_as_states() -> None:
     d = _linear_record(150)
@@ -208,6 +210,7 @@ def test_k_step_prediction_encodes_the_window_k_samples_back() -> None:
     np.testing.assert_array_equal(p[: n + k - 1], m.simulate(d).y[: n + k - 1])
 
 
+@pytest.mark.slow
 @SHORT
 def test_several_experiments_and_channels() -> None:
     a, b = _linear_record(120, seed=5), _linear_record(90, seed=6)

@@ -93,6 +93,7 @@ def test_jax_runs_in_float64_whoever_imports_it_first(first: str) -> None:
     assert "X64" not in lines[1] and lines[2] == "0"
 
 
+@pytest.mark.slow
 def test_load_in_a_fresh_process_finds_every_family(tmp_path: Path) -> None:
     # nlid.load must know a family's class even when nothing has imported that family yet.
     rng = np.random.default_rng(0)

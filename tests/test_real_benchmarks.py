@@ -11,6 +11,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
+
 import nlid
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +39,7 @@ def test_cascaded_tanks_test_rmse(shared_data: Path) -> None:
     assert c.score(m, test) < TANKS_TARGET
 
 
+@pytest.mark.slow
 def test_emps_test_rmse(shared_data: Path) -> None:
     rb = _bench()
     train, test = nlid.datasets.emps(shared_data / "emps")

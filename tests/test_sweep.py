@@ -235,6 +235,7 @@ def cluster():
         yield c
 
 
+@pytest.mark.slow
 def test_user_client_runs_the_same_code_and_a_closed_client_is_refused(cluster):
     grid = {"nb": [1, 2], "nf": [1]}
     ref = nlid.sweep(fit_oe, grid, data=DATA, validation=VAL, client="serial", progress=False)

@@ -117,6 +117,7 @@ def test_save_load_round_trip_and_export(tmp_path) -> None:
     assert mod.exists()
 
 
+@pytest.mark.slow
 def test_estimated_initial_state() -> None:
     d, _ = _record(N=700, seed=2)
     late = nlid.IOData(d.y[100:], d.u[100:], d.Ts, input_names=["u"], output_names=["y"])
@@ -127,6 +128,7 @@ def test_estimated_initial_state() -> None:
     assert np.sqrt(np.mean(e**2)) < 1e-6
 
 
+@pytest.mark.slow
 def test_two_inputs_meet_before_the_nonlinearity() -> None:
     rng = np.random.default_rng(3)
     u = rng.normal(size=(500, 2))
