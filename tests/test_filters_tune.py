@@ -206,3 +206,20 @@ def test_particle_filter_tuned_without_gradient():
     sp = nlid.tune_noise(_form(), (y, u), "pf", "scalar", objective="prediction",
                          correct_every=2, n_particles=400, key=0)
     assert np.all(np.linalg.eigvalsh(sp.Q) > 0) and sp.R[0, 0] > 0
+
+
+def test_full_structure_starts_from_a_low_rank_recipe():
+    """A rank-one recipe (K Λ Kᵀ, two states, one output) has no Cholesky factor; the full
+    structure floors its eigenvalues and starts, and its result is positive definite."""
+    k = np.array([[1.0], [0.5]])
+    ss0 = nlid.StateSpaceForm(f=lambda x, u: jnp.array([[0.9, 0.1], [0.0, 0.7]]) @ x + u,
+                              h=lambda x, u: x[:1], nx=2, nu=1, Q=k @ k.T, R=np.eye(1),
+                              P0=np.eye(2))
+    par = _Param("full", np.array([[1.0, 0.0], [0.5, 0.0]]), np.eye(1))  # a factor of k kᵀ
+    Lq, _ = par.factors(jnp.asarray(par.theta0))
+    np.testing.assert_allclose(np.asarray(Lq @ Lq.T), k @ k.T, atol=1e-5)
+    rng = np.random.default_rng(4)
+    u = rng.standard_normal((200, 2))
+    y = rng.standard_normal((200, 1))
+    ss = nlid.tune_noise(ss0, (y, u), "ekf", "full", max_iter=5)
+    assert np.all(np.linalg.eigvalsh(ss.Q) > 0)

@@ -104,7 +104,12 @@ class _Param:
         elif structure == "diagonal":
             self.theta0 = np.concatenate([0.5 * np.log(q0), 0.5 * np.log(r0)])
         else:  # full: start from the (floored) recipe's factors
-            Qs = Lq0 @ Lq0.T + np.diag(np.where(np.diag(Lq0 @ Lq0.T) > floor, 0.0, floor))
+            # A recipe such as K Λ Kᵀ is often of low rank (one output, many states), so its
+            # eigenvalues are floored, not only its diagonal: the start is then positive
+            # definite and has a Cholesky factor.
+            lam, V = np.linalg.eigh(0.5 * (Lq0 @ Lq0.T + (Lq0 @ Lq0.T).T))
+            lam_floor = 1e-6 * max(float(np.max(lam)), 0.0) if np.any(lam > 0) else 1e-6
+            Qs = (V * np.maximum(lam, lam_floor)) @ V.T
             Lqs = np.linalg.cholesky(0.5 * (Qs + Qs.T))
             self.theta0 = np.concatenate([self._pack(Lqs), self._pack(Lr0)])
         self.iq = np.tril_indices(nx)
