@@ -50,6 +50,8 @@ from typing import Any
 import nlid
 
 MATLAB = {"narx": 78.18, "hw": 89.91, "nss": 65.19, "greybox": 85.52, "predictor": 90.87}
+# The table's filter columns: the particle filter with either proposal.
+FILTER_COLUMNS = ("ekf", "ukf", "pf", "pf_lin")
 LABEL = {"narx": "nonlinear ARX", "hw": "Hammerstein-Wiener [7 7 1]",
          "nss": "neural state space (state 1)", "greybox": "grey box, output error",
          "predictor": "grey box, predictor form (1 step)"}
@@ -221,7 +223,11 @@ def filter_scores(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, 
     row: dict[str, Any] = {"key": family, "sim": fm["sim"]}
 
     def fit(ss: Any, kind: str) -> float | str:
-        opts = ({"n_particles": 1000, "key": jax.random.PRNGKey(0)} if kind == "pf" else {})
+        opts: dict[str, Any] = {}
+        if kind.startswith("pf"):
+            opts = {"n_particles": 1000, "key": jax.random.PRNGKey(0),
+                    "proposal": "linearized" if kind == "pf_lin" else "bootstrap"}
+            kind = "pf"
         try:
             res = nlid.run_filter(nlid.estimator(ss, kind, **opts), d_te, correct_every=10)
         except nlid.FilterDivergedError as exc:
@@ -237,10 +243,12 @@ def filter_scores(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, 
     # The particle filter takes the UKF's noise: its own search (tune_noise(kind="pf"), a
     # simplex on a fixed-key objective) fitted the training half better and the other half
     # worse on this record (nonlinear ARX 72.4 % against 79.2 % with the UKF's noise).
-    tuned["pf"] = tuned["ukf"]
+    tuned["pf"] = tuned["pf_lin"] = tuned["ukf"]
     row["tune_time"] = time.perf_counter() - t0
-    for kind in ("ekf", "ukf", "pf"):
+    for kind in FILTER_COLUMNS:
+        t1 = time.perf_counter()
         row[kind] = (fit(ss_te, kind), fit(tuned[kind], kind))
+        row[kind + "_time"] = time.perf_counter() - t1
     return row
 
 
@@ -250,11 +258,13 @@ def print_filter_table(rows: list[dict[str, Any]], where: str) -> None:
 
     print(f"\n10-step fits on {where} (predict every sample, correct every 10th): "
           "the form's noise -> tuned noise")
-    print("| model | simulation | EKF | UKF | PF | tuning time |")
-    print("|---|---|---|---|---|---|")
+    print("| model | simulation | EKF | UKF | PF, bootstrap | PF, linearised | tuning time | "
+          "PF run time: bootstrap / linearised |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        cells = " | ".join(f"{num(r[k][0])} -> {num(r[k][1])}" for k in ("ekf", "ukf", "pf"))
-        print(f"| {LABEL[r['key']]} | {num(r['sim'])} | {cells} | {r['tune_time']:.0f} s |")
+        cells = " | ".join(f"{num(r[k][0])} -> {num(r[k][1])}" for k in FILTER_COLUMNS)
+        print(f"| {LABEL[r['key']]} | {num(r['sim'])} | {cells} | {r['tune_time']:.0f} s | "
+              f"{r['pf_time']:.0f} s / {r['pf_lin_time']:.0f} s |")
 
 
 def print_table(table: list[dict[str, Any]]) -> None:

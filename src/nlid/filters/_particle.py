@@ -7,6 +7,14 @@ the effective sample size ``1/Σwᵢ²`` drops below ``r·N`` (``r = 0.5``) or e
 correction ('interval'); weights are reset to ``1/N`` afterwards. Between corrections the weights
 are untouched (multi-rate: no reweighting or resampling at samples without a measurement).
 
+Two proposals for the Gaussian model ``x+ = f(x,u) + w``, ``y = h(x,u) + v``: the bootstrap
+proposal (the transition, weights times the likelihood, as MATLAB) and the linearised optimal
+proposal (Doucet, Godsill & Andrieu 2000, sec. II.D): at a correction every particle's last
+process-noise draw is made again given ``y``, from the Gaussian that linearising ``h`` around the
+particle's pre-noise mean gives, and its weight is multiplied by the predictive density of ``y``
+from that mean. With many precise outputs the bootstrap weights concentrate on one particle;
+the linearised proposal moves the particles to the measurement instead.
+
 The random key is explicit: an ``int`` seed or a JAX PRNG key. It is split once per predict and
 once per correction, so a run is reproducible from the key alone.
 """
@@ -31,19 +39,24 @@ from ._common import (
     as_input,
     as_output,
     cached_jit,
+    chol_checked,
+    chol_solve,
     check_cov,
     check_noise,
     check_returns,
     check_state,
     check_x0_matches_P0,
+    gauss_loglik,
+    mm,
     raise_status,
 )
 from ._measurement import LikSpec, Measurement, _GaussLik
 from ._spec import MeasNoise, StateNoise, make_meas_noise, make_state_noise
 
 __all__ = ["ParticleFilter", "resample_indices", "gaussian_noise", "RESAMPLING_METHODS", "PFCore",
-           "PFState"]
+           "PFState", "PROPOSALS"]
 
+PROPOSALS = ("bootstrap", "linearized")
 RESAMPLING_METHODS = ("multinomial", "systematic", "stratified", "residual")
 ESTIMATE_METHODS = ("mean", "maxweight")
 POLICIES = ("ratio", "interval")
@@ -56,6 +69,12 @@ class PFState(NamedTuple):
     x: jax.Array  # current estimate (computed before any resampling)
     P: jax.Array  # its covariance
     since: jax.Array  # corrections since the last resampling (for the 'interval' policy)
+    # The linearised proposal re-draws, at a correction, the noise added since the last one: it
+    # keeps every particle's noise-free path from the last correction (``means``, (N, nx)) and
+    # the covariance of the noise accumulated along it (``Sigma``, (nx, nx), zero right after
+    # a correction). The bootstrap proposal carries empty arrays here.
+    means: jax.Array
+    Sigma: jax.Array
 
 
 class PFInfo(NamedTuple):
@@ -161,6 +180,7 @@ class PFCore:
     circular: tuple[int, ...] = ()
     covariance: bool = True
     roughening: float = 0.0
+    proposal: str = "bootstrap"
 
     kind = "pf"
 
@@ -211,11 +231,70 @@ class PFCore:
                 Lq = g * sn.Lqt + (1.0 - g) * sn.Lq
             E = gaussian_noise(sub, (X.shape[0], Lq.shape[1]))
             Xn = Xn + E @ Lq.T
+            if self.proposal == "linearized":
+                means, Sigma = self._propagate(sn, st, u, args, yc, g, Lq)
+        if self.proposal != "linearized":
+            means, Sigma = st.means, st.Sigma
         x, P = self.estimate_moments(Xn, st.logw)
         ok = jnp.all(jnp.isfinite(Xn))
         status = jnp.where(ok, STATUS_OK, STATUS_NONFINITE).astype(jnp.int32)
-        st = PFState(Xn, st.logw, key, x, P, st.since)
+        st = PFState(Xn, st.logw, key, x, P, st.since, means, Sigma)
         return st, jnp.zeros((self.nx, self.nx)), status
+
+    def _propagate(self, sn: StateNoise, st: PFState, u: jax.Array, args: tuple,
+                   yc: jax.Array, g: jax.Array, Lq: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The noise-free paths one step on, and the covariance of the noise along them.
+
+        ``Σ ← F Σ Fᵀ + Q`` with ``F = ∂f/∂x`` at the weighted mean of the paths: one Jacobian
+        per step for all particles (exact for a linear ``f``). Right after a correction
+        ``Σ = 0`` and the paths are the particles, so the decorrelated transition of a model
+        with ``S`` enters through its mean and its reduced noise only.
+        """
+        M = st.means
+        fx = lambda x: self.f(x, u, *args)  # noqa: E731
+        Mn = jax.vmap(fx)(M)
+        if self.correlated:
+            Zh = jax.vmap(lambda x: self.h(x, u, *args))(M)
+            Mn = Mn + g * ((yc - Zh) @ sn.SRi.T)
+        F = jax.jacfwd(fx)(jnp.exp(st.logw) @ M)
+        Sigma = mm(mm(F, st.Sigma), F.T) + mm(Lq, Lq.T)
+        return Mn, 0.5 * (Sigma + Sigma.T)
+
+    def propose(self, lik: LikSpec, mnoise: MeasNoise, st: PFState, y: jax.Array, u: jax.Array,
+                args: tuple, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The linearised optimal proposal: new particles and their log-likelihood increments.
+
+        Particle ``i`` is its noise-free path ``mᵢ`` plus the noise ``dᵢ = xᵢ − mᵢ`` accumulated
+        since the last correction, ``dᵢ ~ N(0, Σ)`` to first order. With ``H = ∂h/∂x(mᵢ)``,
+        ``S = H Σ Hᵀ + R`` and ``K = Σ Hᵀ S⁻¹``, the increment is ``log N(y; h(mᵢ), S)`` and the
+        new particle ``mᵢ + dᵢ + K (y − h(mᵢ) − H dᵢ − v)`` with a fresh ``v ~ N(0, R)``: given
+        ``mᵢ`` it has mean ``mᵢ + K (y − h(mᵢ))`` and covariance
+        ``(I − KH) Σ (I − KH)ᵀ + K R Kᵀ = (I − KH) Σ``, the optimal proposal's when ``f`` and
+        ``h`` are linear. Only ``S`` (ny × ny) is factorised, so a singular ``Σ`` needs no care.
+        """
+        if not isinstance(lik.loglik, _GaussLik):
+            raise ValueError(
+                f"proposal='linearized' needs a Gaussian measurement (an h with its R); the "
+                f"{lik.label} is a user log-likelihood: use proposal='bootstrap' for it")
+        h = lik.loglik.h
+        Lr = mnoise.Lr
+        D = st.particles - st.means
+        if self.circular:
+            c = jnp.asarray(self.circular)
+            D = D.at[:, c].set(_wrap(D[:, c]))
+        V = gaussian_noise(key, (D.shape[0], Lr.shape[0])) @ Lr.T
+
+        def one(m: jax.Array, d: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+            z, lin = jax.linearize(lambda x: h(x, u, *args), m)
+            B = jax.vmap(lin, out_axes=1)(st.Sigma)  # H Σ (Σ symmetric), (ny, nx)
+            Ls, _ = chol_checked(jax.vmap(lin, out_axes=1)(B) + mnoise.R, 0.0)  # H Σ Hᵀ + R
+            e = y - z
+            x = m + d + B.T @ chol_solve(Ls, e - lin(d) - v)
+            return gauss_loglik(e, Ls), x
+
+        ll, X = jax.vmap(one)(st.means, D, V)
+        check_returns(lik.label, ll, (X.shape[0],))
+        return ll, X
 
     def loglik(self, lik: LikSpec, mnoise: MeasNoise | None, X: jax.Array, y: jax.Array,
                u: jax.Array, args: tuple) -> jax.Array:
@@ -231,8 +310,13 @@ class PFCore:
                 ) -> tuple[PFState, PFInfo]:
         lik = self.lik if meas is None else meas
         mnoise = params.mnoise if mnoise is None else mnoise
-        X = st.particles
-        a = st.logw + self.loglik(lik, mnoise, X, y, u, args)
+        key, sub = jax.random.split(st.key)
+        if self.proposal == "linearized":
+            ll, X = self.propose(lik, mnoise, st, y, u, args, jax.random.fold_in(sub, 2))
+        else:
+            X = st.particles
+            ll = self.loglik(lik, mnoise, X, y, u, args)
+        a = st.logw + ll
         logz = jax.scipy.special.logsumexp(a)
         good = jnp.isfinite(logz)
         logw = jnp.where(good, a - logz, st.logw)
@@ -244,7 +328,6 @@ class PFCore:
             do = ess < self.min_ess_ratio * self.n_particles
         else:
             do = since >= self.interval
-        key, sub = jax.random.split(st.key)
         n = self.n_particles
 
         def resample(args_: tuple) -> tuple:
@@ -263,7 +346,13 @@ class PFCore:
 
         X, logw, since = jax.lax.cond(do, resample, lambda a_: a_, (X, logw, since))
         status = jnp.where(good, STATUS_OK, STATUS_LIKELIHOOD).astype(jnp.int32)
-        st = PFState(X, logw, key, x, P, since)
+        if self.proposal == "linearized":
+            # The particles are new draws given y: their paths restart there, without noise
+            # (a further correction before the next predict only reweights them).
+            means, Sigma = X, jnp.zeros_like(st.Sigma)
+        else:
+            means, Sigma = st.means, st.Sigma
+        st = PFState(X, logw, key, x, P, since, means, Sigma)
         return st, PFInfo(jnp.where(good, logz, -jnp.inf), status, ess, do)
 
     def output(self, params: PFParams, st: PFState, u: jax.Array, args: tuple) -> jax.Array:
@@ -357,6 +446,7 @@ class ParticleFilter:
         initial_particles: Any = None,
         covariance: bool = True,
         roughening: float = 0.0,
+        proposal: str = "bootstrap",
         nu: int | None = None,
         _gauss: tuple | None = None,
     ) -> None:
@@ -379,6 +469,12 @@ class ParticleFilter:
         if resampling_policy not in POLICIES:
             raise ValueError(f"'resampling_policy' must be one of {POLICIES}; got "
                              f"{resampling_policy!r}")
+        if proposal not in PROPOSALS:
+            raise ValueError(f"'proposal' must be one of {PROPOSALS}; got {proposal!r}")
+        if proposal == "linearized" and _gauss is None:
+            raise ValueError("proposal='linearized' needs the Gaussian model f, h, Q, R "
+                             "(ParticleFilter.gaussian or nlid.estimator(..., 'pf')); a filter "
+                             "with its own 'transition' supports proposal='bootstrap' only")
         rough = check_positive(roughening, "roughening", allow_zero=True)
         r = check_positive(min_ess_ratio, "min_ess_ratio")
         if r > 1:
@@ -406,7 +502,7 @@ class ParticleFilter:
             self._R_resid = Rm
             self._core = PFCore(nx, n, None, f, h, lik, Sm is not None, resampling,
                                 resampling_policy, r, int(resampling_interval), estimate, circ,
-                                bool(covariance), rough)
+                                bool(covariance), rough, proposal)
             self.ny = ny
         else:
             self._S = None
@@ -430,12 +526,19 @@ class ParticleFilter:
             if not np.all(np.isfinite(X0)):
                 raise ValueError("'initial_particles' must be finite")
             X0 = jnp.asarray(X0)
+            means, Sigma = X0, jnp.zeros((nx, nx))
         else:
-            X0, key = jax.jit(partial(_pf_init_impl, nx, n))(key, jnp.asarray(x0),
-                                                              jnp.asarray(np.linalg.cholesky(P0)))
+            L0 = jnp.asarray(np.linalg.cholesky(P0))
+            X0, key = jax.jit(partial(_pf_init_impl, nx, n))(key, jnp.asarray(x0), L0)
+            # The initial draw x0 + L0 ε is the first noise the linearised proposal re-draws:
+            # the paths start at x0 with Σ = P0, so a correction before any predict samples
+            # N(x0, P0) given y (given particles have no such spread and start their paths).
+            means, Sigma = jnp.broadcast_to(jnp.asarray(x0), (n, nx)), jnp.asarray(P0)
         logw = jnp.full((n,), -np.log(n))
         x, P = self._core.estimate_moments(X0, logw)
-        self._st = PFState(X0, logw, key, x, P, jnp.zeros((), jnp.int32))
+        if proposal != "linearized":
+            means, Sigma = jnp.zeros((0, nx)), jnp.zeros((0, 0))
+        self._st = PFState(X0, logw, key, x, P, jnp.zeros((), jnp.int32), means, Sigma)
         self._yc = jnp.zeros(self.ny or 0)
         self._g = jnp.zeros(())
 
