@@ -24,7 +24,9 @@ that no training part covers).
 
 ``--filters`` adds the example's filter set-up for every family: each model's
 ``state_space()`` (the grey box: its predictor form, Euler steps of Ts/100), EKF, UKF and a
-1,000-particle filter, predicting every sample and correcting every 10th. Each is run with the
+1,000-particle filter, predicting every sample and correcting every 10th. The particle filter
+runs twice: as the bootstrap filter (the default) and with ``proposal="linearized",
+regularization="auto"``. Each is run with the
 form's own noise and with the noise that ``nlid.tune_noise`` learns on the training part (the
 10-step prediction error, ``correct_every=10``; the particle filter takes the UKF's), and its
 10-step fit is printed beside the model's free-run simulation fit on the same part.
@@ -50,7 +52,9 @@ from typing import Any
 import nlid
 
 MATLAB = {"narx": 78.18, "hw": 89.91, "nss": 65.19, "greybox": 85.52, "predictor": 90.87}
-# The table's filter columns: the particle filter with either proposal.
+# The table's filter columns: the particle filter as the bootstrap filter and with the
+# linearised proposal and the regularisation kernel (the options nlid's demo uses for the
+# neural state space).
 FILTER_COLUMNS = ("ekf", "ukf", "pf", "pf_lin")
 LABEL = {"narx": "nonlinear ARX", "hw": "Hammerstein-Wiener [7 7 1]",
          "nss": "neural state space (state 1)", "greybox": "grey box, output error",
@@ -225,8 +229,9 @@ def filter_scores(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, 
     def fit(ss: Any, kind: str) -> float | str:
         opts: dict[str, Any] = {}
         if kind.startswith("pf"):
-            opts = {"n_particles": 1000, "key": jax.random.PRNGKey(0),
-                    "proposal": "linearized" if kind == "pf_lin" else "bootstrap"}
+            opts = {"n_particles": 1000, "key": jax.random.PRNGKey(0)}
+            if kind == "pf_lin":
+                opts.update(proposal="linearized", regularization="auto")
             kind = "pf"
         try:
             res = nlid.run_filter(nlid.estimator(ss, kind, **opts), d_te, correct_every=10)
@@ -258,8 +263,8 @@ def print_filter_table(rows: list[dict[str, Any]], where: str) -> None:
 
     print(f"\n10-step fits on {where} (predict every sample, correct every 10th): "
           "the form's noise -> tuned noise")
-    print("| model | simulation | EKF | UKF | PF, bootstrap | PF, linearised | tuning time | "
-          "PF run time: bootstrap / linearised |")
+    print("| model | simulation | EKF | UKF | PF, bootstrap | PF, linearised + kernel | "
+          "tuning time | PF run time: bootstrap / linearised |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         cells = " | ".join(f"{num(r[k][0])} -> {num(r[k][1])}" for k in FILTER_COLUMNS)

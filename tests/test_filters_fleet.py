@@ -42,10 +42,17 @@ def fleet_case():
     return forms, data
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
+def _kind_options(kind, n):
+    """(kind, options): "pf_lin" is the particle filter with the linearised proposal."""
+    if kind == "pf_lin":
+        return "pf", {"n_particles": n, "proposal": "linearized"}
+    return kind, ({"n_particles": n} if kind == "pf" else {})
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf", "pf_lin"])
 def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
     forms, data = fleet_case
-    opts = {"n_particles": 64} if kind == "pf" else {}
+    kind, opts = _kind_options(kind, 64)
     fleet = nlid.estimator(forms, kind, **opts)
     assert isinstance(fleet, nlid.FilterFleet) and fleet.n_units == B
     res = nlid.run_filter(fleet, data, correct_every=3)
@@ -61,10 +68,10 @@ def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
     assert np.abs(res[0].states - res[1].states).max() > 1e-3
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
+@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf", "pf_lin"])
 def test_fleet_step_equals_unit_steps(fleet_case, kind):
     forms, data = fleet_case
-    opts = {"n_particles": 32} if kind == "pf" else {}
+    kind, opts = _kind_options(kind, 32)
     fleet = nlid.estimator(forms, kind, **opts)
     units = []
     for i in range(B):

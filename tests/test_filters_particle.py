@@ -233,3 +233,129 @@ def test_roughening_spreads_resampled_copies():
     with pytest.raises(ValueError, match="'roughening' must be a finite non-negative"):
         nlid.ParticleFilter.gaussian(f, h, np.zeros(2), np.eye(2), np.zeros((2, 2)),
                                      np.array([[1e-4]]), roughening=-0.1, **base)
+
+
+def _precise_system(correlated):
+    """Four states, six outputs measured 1000x more precisely than the model's recipe noise."""
+    A, B, C, Q, R, S = random_system(4, 6, 2, seed=21, correlated=correlated)
+    R = 1e-3 * R
+    S = None if S is None else np.sqrt(1e-3) * S  # keeps [[Q, S], [Sᵀ, R]] positive definite
+    y, u = simulate(A, B, C, Q, R, S, 60, seed=21)
+    y[[15, 16, 35]] = np.nan  # missing measurements: skipped by the filters and the reference
+    return A, B, C, Q, R, S, y, u
+
+
+@pytest.mark.parametrize("correlated, regularization", [(False, None), (True, None),
+                                                         (False, "auto")])
+def test_linearized_proposal_is_exact_for_a_linear_model(correlated, regularization):
+    """Linear f and h: the linearised proposal is the optimal one, so the particle filter
+    converges to the exact Kalman filter (here correcting every 5th sample, NaN skipped) with
+    six precise outputs, where the bootstrap filter of the same size is far off. The kernel
+    of the regularisation keeps a Gaussian cloud Gaussian, so it converges too."""
+    A, B, C, Q, R, S, y, u = _precise_system(correlated)
+    f, h = linear_fns(A, B, C)
+    x0, P0 = np.zeros(4), np.eye(4)
+    xs, Ps, _, _, ll = kf_reference(A, B, C, Q, R, S, x0, P0, y, u, 5)
+    sd = np.sqrt(np.diagonal(Ps, axis1=1, axis2=2))
+
+    def run(proposal):
+        pf = nlid.ParticleFilter.gaussian(f, h, x0, P0, Q, R, S, n_particles=2000, key=3,
+                                          proposal=proposal, regularization=regularization)
+        return nlid.run_filter(pf, (y, u), correct_every=5)
+
+    res = run("linearized")
+    z = (res.states - xs) / sd
+    assert np.mean(np.abs(z)) < 0.05 and np.max(np.abs(z)) < 0.3
+    dP = np.abs(np.diagonal(res.covariances, axis1=1, axis2=2) - sd**2) / sd**2
+    assert np.median(dP) < 0.06 and np.max(dP) < 0.4
+    assert abs(res.log_likelihood - ll) < 0.02 * abs(ll)
+    boot = run("bootstrap")
+    assert np.mean(np.abs((boot.states - xs) / sd)) > 1.0
+    assert abs(boot.log_likelihood - ll) > 10 * abs(ll)
+
+
+def test_linearized_proposal_first_correction_and_online_steps():
+    """Before any predict the proposal samples N(x0, P0) given y (exact Kalman update); the
+    online object, its clone and a Gaussian Measurement with the same h, R agree."""
+    A, B, C, Q, R, _, y, u = _precise_system(False)
+    f, h = linear_fns(A, B, C)
+    x0, P0 = np.ones(4), 2.0 * np.eye(4)
+    pf = nlid.ParticleFilter.gaussian(f, h, x0, P0, Q, R, n_particles=4000, key=1,
+                                      proposal="linearized")
+    Syy = C @ P0 @ C.T + R
+    K = P0 @ C.T @ np.linalg.inv(Syy)
+    x_exact = x0 + K @ (y[0] - C @ x0)
+    P_exact = P0 - K @ Syy @ K.T
+    a, b = pf.clone(), pf.clone()
+    x, P = a.correct(y[0], u[0])
+    sd = np.sqrt(np.diag(P_exact))
+    assert np.max(np.abs((x - x_exact) / sd)) < 0.15
+    np.testing.assert_allclose(np.diag(P), np.diag(P_exact), rtol=0.15)
+    xb, _ = b.correct(y[0], u[0], measurement=nlid.Measurement(h, R))
+    np.testing.assert_allclose(xb, x, atol=1e-12)  # same key, same proposal
+    a.predict(u[0])
+    b.predict(u[0])
+    np.testing.assert_allclose(a.particles, b.particles, atol=1e-12)
+    assert np.isfinite(pf.state).all() and np.allclose(pf.state, pf.clone().state)
+
+
+def test_linearized_proposal_bad_input():
+    A, B, C, Q, R, _ = random_system(2, 1, 1, seed=8, correlated=False)
+    f, h = linear_fns(A, B, C)
+    with pytest.raises(ValueError, match=r"'proposal' must be one of .*'optimal'"):
+        nlid.ParticleFilter.gaussian(f, h, np.zeros(2), np.eye(2), Q, R, proposal="optimal")
+    with pytest.raises(ValueError, match="'transition' supports proposal='bootstrap' only"):
+        nlid.ParticleFilter(lambda p, u, k: p, lambda p, y, u: jnp.zeros(p.shape[0]),
+                            np.zeros(2), np.eye(2), proposal="linearized")
+    pf = nlid.ParticleFilter.gaussian(f, h, np.zeros(2), np.eye(2), Q, R, n_particles=20,
+                                      proposal="linearized")
+    lik = nlid.Measurement(likelihood=lambda p, y, u: jnp.zeros(p.shape[0]), outputs=[0])
+    with pytest.raises(ValueError, match="needs a Gaussian measurement"):
+        pf.correct([0.0], [0.0], measurement=lik)
+    # the estimator passes the option (and checks it) like the constructor
+    ss = nlid.StateSpaceForm(f=f, h=h, nx=2, Q=Q, R=R)
+    assert nlid.estimator(ss, "pf", proposal="linearized").core.proposal == "linearized"
+    with pytest.raises(ValueError, match="'proposal' must be one of"):
+        nlid.estimator(ss, "pf", proposal="Linearized")
+
+
+def test_regularization_keeps_the_weighted_moments():
+    """The kernel draw N(a xᵢ + (1 − a) x̄, h² P) of resampled particles has the weighted mean
+    and covariance of the particles before resampling (Liu & West's shrinkage)."""
+    from nlid.filters._particle import _bandwidth
+
+    pf = nlid.ParticleFilter.gaussian(lambda x, u: x, lambda x, u: x[:1], np.zeros(3),
+                                      np.eye(3), np.eye(3), 1.0, n_particles=40_000,
+                                      regularization=0.6)
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(40_000, 3)) @ np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 0.3],
+                                                 [0.0, 0.0, 0.2]]) + [1.0, -2.0, 0.5]
+    logw = -0.5 * np.sum((X - [1.5, -2.0, 0.4]) ** 2, axis=1)
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    mean = w @ X
+    cov = ((X - mean) * w[:, None]).T @ (X - mean)
+    idx = resample_indices(jax.random.PRNGKey(0), jnp.asarray(w), "systematic")
+    Xk, M, S = pf.core.regularize(jnp.asarray(X), jnp.log(jnp.asarray(w)), jnp.asarray(X)[idx],
+                                  jax.random.PRNGKey(1))
+    Xk = np.asarray(Xk)
+    sd = np.sqrt(np.diag(cov))
+    assert np.max(np.abs(Xk.mean(axis=0) - mean) / sd) < 0.03
+    np.testing.assert_allclose(np.cov(Xk.T), cov, atol=0.05 * sd.max() ** 2)
+    np.testing.assert_allclose(np.asarray(S), 0.36 * cov, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(M), 0.8 * X[np.asarray(idx)] + 0.2 * mean, atol=1e-12)
+    # Silverman's bandwidth: 0.63 for 14 states and 1,000 particles
+    assert _bandwidth("auto", 1000, 14) == pytest.approx((4 / 16000) ** (1 / 18))
+    assert _bandwidth(None, 1000, 14) == 0.0
+
+
+@pytest.mark.parametrize("bad, match", [("silverman", "'regularization' must be None, 'auto'"),
+                                        (1.0, "a bandwidth in \\(0, 1\\)"),
+                                        (-0.1, "'regularization' must be a finite positive")])
+def test_regularization_bad_input(bad, match):
+    with pytest.raises(ValueError, match=match):
+        nlid.ParticleFilter.gaussian(lambda x, u: x, lambda x, u: x, [0.0], 1.0, 1.0, 1.0,
+                                     regularization=bad)
+    with pytest.raises(ValueError, match="give one of them"):
+        nlid.ParticleFilter.gaussian(lambda x, u: x, lambda x, u: x, [0.0], 1.0, 1.0, 1.0,
+                                     regularization="auto", roughening=0.2)

@@ -166,13 +166,14 @@ def test_singular_recipe_tuned_for_the_ukf():
     assert not ie.finite_differences
 
 
-def test_particle_filter_tuning_runs_and_reproduces():
+@pytest.mark.parametrize("proposal", ["bootstrap", "linearized"])
+def test_particle_filter_tuning_runs_and_reproduces(proposal):
     y, u = _simulate(200, 5)
     ss, info = nlid.tune_noise(_form(), (y, u), "pf", "diagonal", return_info=True,
-                               n_particles=100, key=0, max_iter=20)
+                               n_particles=100, key=0, max_iter=20, proposal=proposal)
     assert info.final_value < info.initial_value
     again = nlid.tune_noise(_form(), (y, u), "pf", "diagonal", n_particles=100, key=0,
-                            max_iter=20)
+                            max_iter=20, proposal=proposal)
     np.testing.assert_array_equal(again.Q, ss.Q)  # reproducible from the key
     assert np.all(np.linalg.eigvalsh(ss.Q) > 0) and ss.R[0, 0] > 0
 

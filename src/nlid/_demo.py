@@ -24,6 +24,15 @@ __all__ = ["run_demo", "MODEL_KEYS"]
 
 MODEL_KEYS = ("narx", "hw", "nss", "greybox")
 FILTER_KINDS = ("ekf", "ukf", "pf")
+# The particle filter's options per model family, where they differ from the bootstrap
+# defaults. The neural state space's form measures its 14 lagged states: a correction then
+# tells the filter about the 9 uncorrected samples before it, and 1,000 bootstrap particles
+# collapse onto one (10-step fits of 32 % and 3 % on the halves of the robot-arm record
+# against the UKF's 51 % and 63 %). The linearised proposal with the regularisation kernel
+# reaches 49 % and 60 % (benchmarks/real_robot_arm.py --filters); on the other families the
+# bootstrap filter is as good and faster.
+PF_OPTIONS: dict[str, dict[str, Any]] = {"nss": {"proposal": "linearized",
+                                                 "regularization": "auto"}}
 
 
 def _table_html(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -310,7 +319,8 @@ def _filters(run: _ModelRun, quick: bool, rep: _Report, key: int) -> None:
     for ax, kind in zip(axes, FILTER_KINDS, strict=True):
         opts: dict[str, Any] = {}
         if kind == "pf":
-            opts = {"n_particles": 200 if quick else 1000, "key": key}
+            opts = {"n_particles": 200 if quick else 1000, "key": key,
+                    **PF_OPTIONS.get(run.key, {})}
         run.recipe_fits[kind] = float("nan")
         res = filt = None
         forms = [("own", run.ss)] + ([("learned", tuned[kind])] if kind in tuned else [])
