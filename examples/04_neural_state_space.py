@@ -82,7 +82,10 @@ print(f"\n{ss}")
 filters = {
     "EKF": nlid.estimator(ss, "ekf"),
     "UKF": nlid.estimator(ss, "ukf"),
-    "PF": nlid.estimator(ss, "pf", n_particles=N_PARTICLES, key=0),
+    # The 14 lagged states are measured too: bootstrap particles collapse onto one at each
+    # correction, the linearised proposal with the regularisation kernel does not.
+    "PF": nlid.estimator(ss, "pf", n_particles=N_PARTICLES, key=0, proposal="linearized",
+                         regularization="auto"),
 }
 fig, axes = plt.subplots(len(filters), 1, figsize=(9, 7), sharex=True)
 for ax, (label, filt) in zip(axes, filters.items(), strict=True):

@@ -109,6 +109,11 @@ def test_filter_channel_count_ts_and_particles(setup, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["filter", str(model), str(csv), "--kind", "pf", "--particles", "0"] + out)
     assert exc.value.code == 2 and "expected a positive integer" in capsys.readouterr().err
+    pf = ["filter", str(model), str(csv), "--inputs", "u", "--outputs", "y", "--kind", "pf",
+          "--particles", "20"] + out
+    _fails(pf + ["--regularization", "wide"], "--regularization must be 'auto' or a number")
+    _fails(pf + ["--regularization", "2"], "'regularization' must be None, 'auto' or a bandwidth")
+    assert main(pf + ["--proposal", "linearized", "--regularization", "auto", "--quiet"]) == 0
     # No Ts column and no --ts: the model's sample time is used.
     no_ts = _write_csv(tmp_path / "nots.csv", with_ts=False, seed=1)
     assert main(["filter", str(model), str(no_ts), "--inputs", "u", "--outputs", "y"] + out) == 0

@@ -89,7 +89,7 @@ def test_snippets_run(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 # The entry points a new user meets first: each docstring carries a short example that runs.
 ENTRY_POINTS = ["nlarx", "nlhw", "nlwh", "WienerHammerstein", "oe", "arx", "nlssest",
                 "nlssest_io", "nlgreyest", "compare", "estimator", "run_filter", "IOData",
-                "IOData.from_dataframe", "IOData.to_dataframe"]
+                "IOData.from_dataframe", "IOData.to_dataframe", "ParticleFilter"]
 # Other docstrings with examples (helpers): kept true by the same runner.
 HELPERS = ["nlid.core._progress.shows_progress", "nlid.core._progress.progress_bar",
            "nlid.data._data.short_names"]

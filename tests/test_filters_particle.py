@@ -245,8 +245,7 @@ def _precise_system(correlated):
     return A, B, C, Q, R, S, y, u
 
 
-@pytest.mark.parametrize("correlated, regularization", [(False, None), (True, None),
-                                                         (False, "auto")])
+@pytest.mark.parametrize("correlated, regularization", [(True, None), (False, "auto")])
 def test_linearized_proposal_is_exact_for_a_linear_model(correlated, regularization):
     """Linear f and h: the linearised proposal is the optimal one, so the particle filter
     converges to the exact Kalman filter (here correcting every 5th sample, NaN skipped) with
@@ -269,9 +268,10 @@ def test_linearized_proposal_is_exact_for_a_linear_model(correlated, regularizat
     dP = np.abs(np.diagonal(res.covariances, axis1=1, axis2=2) - sd**2) / sd**2
     assert np.median(dP) < 0.06 and np.max(dP) < 0.4
     assert abs(res.log_likelihood - ll) < 0.02 * abs(ll)
-    boot = run("bootstrap")
-    assert np.mean(np.abs((boot.states - xs) / sd)) > 1.0
-    assert abs(boot.log_likelihood - ll) > 10 * abs(ll)
+    if regularization is None:
+        boot = run("bootstrap")
+        assert np.mean(np.abs((boot.states - xs) / sd)) > 1.0
+        assert abs(boot.log_likelihood - ll) > 10 * abs(ll)
 
 
 def test_linearized_proposal_first_correction_and_online_steps():

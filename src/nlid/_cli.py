@@ -189,6 +189,13 @@ def _build_parser() -> argparse.ArgumentParser:
                      "the previous input, with a note naming the line; 'error' stops "
                      "(default: %(default)s)")
     flt.add_argument("--key", type=int, default=0, help="random seed for pf")
+    flt.add_argument("--proposal", choices=["bootstrap", "linearized"], default="bootstrap",
+                     help="pf: 'linearized' moves the particles to each measurement (the "
+                     "linearised optimal proposal, for many precise outputs) "
+                     "(default: %(default)s)")
+    flt.add_argument("--regularization", default=None, metavar="auto|H",
+                     help="pf: after each resampling, a Gaussian kernel of bandwidth H in (0, 1) "
+                     "shaped like the particles' covariance ('auto': Silverman's rule)")
     flt.add_argument("-o", "--output", default="-", help="CSV output file (default: stdout)")
     flt.add_argument("--allow-functions", action="store_true",
                      help="allow the model file to import the user functions it names")
@@ -386,7 +393,15 @@ def _cmd_filter(args: argparse.Namespace) -> int:
     _check_channels(args, ss)
     opts: dict[str, Any] = {}
     if args.kind == "pf":
-        opts = {"n_particles": args.particles, "key": args.key}
+        reg: str | float | None = args.regularization
+        if reg is not None and reg != "auto":
+            try:
+                reg = float(reg)
+            except ValueError:
+                raise SystemExit(f"nlid: error: --regularization must be 'auto' or a number in "
+                                 f"(0, 1); got {reg!r}") from None
+        opts = {"n_particles": args.particles, "key": args.key, "proposal": args.proposal,
+                "regularization": reg}
     filt = nlid.estimator(ss, args.kind, **opts)
     d = None
     if args.data != "-":

@@ -32,8 +32,10 @@ def estimator(
             value per unit); a particle fleet's ``key`` seed gives unit ``i`` the key
             ``jax.random.fold_in(jax.random.PRNGKey(key), i)``.
         kind: ``"ekf"`` (:class:`ExtendedKalmanFilter`), ``"ukf"``
-            (:class:`UnscentedKalmanFilter`) or ``"pf"`` (a Gaussian bootstrap
-            :class:`ParticleFilter`, see :meth:`ParticleFilter.gaussian`).
+            (:class:`UnscentedKalmanFilter`) or ``"pf"`` (a :class:`ParticleFilter` of the
+            Gaussian model, see :meth:`ParticleFilter.gaussian`: the bootstrap filter, or
+            with ``proposal="linearized"`` the linearised optimal proposal for forms with
+            many precise outputs).
         **options: passed to the filter's constructor. ``x0``, ``P0``, ``Q``, ``R`` and ``S``
             override the state-space form's values (``S=None`` ignores its cross-covariance).
             ``P0`` defaults to the form's ``P0`` or, if it has none, to the identity (MATLAB's

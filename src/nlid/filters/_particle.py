@@ -9,11 +9,13 @@ are untouched (multi-rate: no reweighting or resampling at samples without a mea
 
 Two proposals for the Gaussian model ``x+ = f(x,u) + w``, ``y = h(x,u) + v``: the bootstrap
 proposal (the transition, weights times the likelihood, as MATLAB) and the linearised optimal
-proposal (Doucet, Godsill & Andrieu 2000, sec. II.D): at a correction every particle's last
-process-noise draw is made again given ``y``, from the Gaussian that linearising ``h`` around the
-particle's pre-noise mean gives, and its weight is multiplied by the predictive density of ``y``
-from that mean. With many precise outputs the bootstrap weights concentrate on one particle;
-the linearised proposal moves the particles to the measurement instead.
+proposal (Doucet, Godsill & Andrieu 2000, sec. II.D): at a correction the process noise every
+particle gathered since the last correction is drawn again given ``y``, from the Gaussian that
+linearising ``h`` on the particle's noise-free path gives, and its weight is multiplied by the
+predictive density of ``y`` from that path. With many precise outputs the bootstrap weights
+concentrate on one particle; the linearised proposal moves the particles to the measurement
+instead. An optional regularisation kernel after resampling (Musso, Oudjane & Le Gland 2001;
+Liu & West 2001) spreads the copies of heavy particles along the posterior's covariance.
 
 The random key is explicit: an ``int`` seed or a JAX PRNG key. It is split once per predict and
 once per correction, so a run is reproducible from the key alone.
@@ -636,7 +638,7 @@ class ParticleFilter:
             X0, key = jax.jit(partial(_pf_init_impl, nx, n))(key, jnp.asarray(x0), L0)
             # The initial draw x0 + L0 ε is the first noise the linearised proposal re-draws:
             # the paths start at x0 with Σ = P0, so a correction before any predict samples
-            # N(x0, P0) given y (given particles have no such spread and start their paths).
+            # N(x0, P0) given y (particles given by the caller start their paths with Σ = 0).
             means, Sigma = jnp.broadcast_to(jnp.asarray(x0), (n, nx)), jnp.asarray(P0)
         logw = jnp.full((n,), -np.log(n))
         x, P = self._core.estimate_moments(X0, logw)
