@@ -49,8 +49,8 @@ def _kind_options(kind, n):
     return kind, ({"n_particles": n} if kind == "pf" else {})
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf", pytest.param("pf", marks=pytest.mark.slow),
-                                  "pf_lin"])
+@pytest.mark.parametrize("kind", ["ekf", "ukf"] + [pytest.param(k, marks=pytest.mark.slow)
+                                                  for k in ("pf", "pf_lin")])
 def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
     forms, data = fleet_case
     kind, opts = _kind_options(kind, 64)
