@@ -407,8 +407,11 @@ class ExtendedKalmanFilterNumpy(_KalmanFilter):
         r = math.sqrt(d)
         e = float(y[0]) - float(z[0])
         K = pxy * (1.0 / d)
-        A = self._eye - K[:, None] * h
-        M = (A @ P) @ A.T
+        # The Joseph form (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ by two rank-one updates (O(nx²)
+        # instead of two nx³ products): B = A P = P − K pxyᵀ (P symmetric), then B Aᵀ =
+        # B − (B h) Kᵀ. The same factors as the product form, so it keeps its robustness.
+        B = P - K[:, None] * pxy
+        M = B - (B @ h)[:, None] * K
         M += (self._rj * K)[:, None] * K
         Pn = M + M.T
         Pn *= 0.5
