@@ -146,6 +146,7 @@ def test_user_errors_are_messages_not_tracebacks(tanks_csv, hw_file, tmp_path):
         main(["filter", str(bad), str(tanks_csv), "--inputs", "uVal", "--outputs", "yVal"])
 
 
+@pytest.mark.slow
 def test_console_script(tanks_csv, tmp_path, capsys):
     model = tmp_path / "arx.nlid"
     assert main(["fit", str(tanks_csv), "--inputs", "uEst", "--outputs", "yEst", "--model", "arx",

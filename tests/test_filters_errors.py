@@ -166,6 +166,7 @@ def test_measurement_errors():
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_ukf_stays_positive_definite_100k_steps():
     nx, hidden, n_steps = 14, 14, 100_000
     rng = np.random.default_rng(0)

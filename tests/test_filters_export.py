@@ -172,7 +172,8 @@ json.dump({"states": run.states.tolist(), "covariances": run.covariances.tolist(
 """
 
 
-@pytest.mark.parametrize(("name", "kind"), [("oe", "ekf"), ("narx", "ukf")])
+@pytest.mark.parametrize(("name", "kind"), [("oe", "ekf"),
+                                            pytest.param("narx", "ukf", marks=pytest.mark.slow)])
 def test_module_runs_without_jax_and_nlid(name, kind, folder, tmp_path):
     path = _exported(name, kind, folder)
     text = path.read_text()

@@ -69,8 +69,8 @@ def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
     assert np.abs(res[0].states - res[1].states).max() > 1e-3
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf"] + [pytest.param(k, marks=pytest.mark.slow)
-                                                  for k in ("pf", "pf_lin")])
+@pytest.mark.parametrize("kind", ["ekf"] + [pytest.param(k, marks=pytest.mark.slow)
+                                     for k in ("ukf", "pf", "pf_lin")])
 def test_fleet_step_equals_unit_steps(fleet_case, kind):
     forms, data = fleet_case
     kind, opts = _kind_options(kind, 32)
@@ -111,6 +111,7 @@ def test_fleet_of_identified_models_and_stacked_arrays():
         assert res[i].fit_percent[0] > 95
 
 
+@pytest.mark.slow
 def test_experiments_of_unequal_lengths_batched_and_trimmed():
     rng = np.random.default_rng(1)
     lens = [150, 90, 40]

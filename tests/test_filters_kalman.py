@@ -252,6 +252,7 @@ def test_correlated_noise_timing_convention():
     assert np.max(np.abs(with_s.predicted_states[1] - no_s.predicted_states[1])) > 1e-6
 
 
+@pytest.mark.slow
 def test_nonadditive_noise_matches_additive_on_linear_model():
     A, B, C, Q, R, _ = random_system(3, 2, 1, seed=7, correlated=False)
     y, u = simulate(A, B, C, Q, R, None, 60, seed=7)
@@ -289,6 +290,7 @@ def nl_h(x, u):
     return jnp.array([x[0] ** 2 / 5.0 + x[1]])
 
 
+@pytest.mark.slow
 def test_ekf_jacobian_options_agree():
     rng = np.random.default_rng(1)
     u = rng.normal(size=(80, 1))

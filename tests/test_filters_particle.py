@@ -82,6 +82,7 @@ def _user_pf(n, **kw):
     return nlid.ParticleFilter(transition, loglik, [0.0], 1.0, n_particles=n, key=0, **kw)
 
 
+@pytest.mark.slow
 def test_ess_ratio_trigger():
     pf = _user_pf(1000)
     X = pf.particles[:, 0]
@@ -142,6 +143,7 @@ def test_maxweight_and_circular_estimates():
     np.testing.assert_allclose(pf.covariance, [[w @ d**2]])
 
 
+@pytest.mark.slow
 def test_pf_online_residual_and_measurement():
     A, B, C, Q, R, _ = random_system(2, 1, 1, seed=8, correlated=False)
     f, h = linear_fns(A, B, C)

@@ -57,8 +57,9 @@ def test_linear_gaussian_estimates_converge():
     assert abs(l2 - l1) < 6.0
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf"])
-@pytest.mark.parametrize("structure", ["scalar", "full", "Q", "R"])
+@pytest.mark.parametrize("kind, structure", [
+    *[("ekf", s) for s in ("scalar", "full", "Q", "R")], ("ukf", "scalar"),
+    *[pytest.param("ukf", s, marks=pytest.mark.slow) for s in ("full", "Q", "R")]])
 def test_structures_and_kinds(kind, structure):
     y, u = _simulate(2000, 5)
     ss = nlid.tune_noise(_form(), (y, u), kind, structure)

@@ -42,7 +42,7 @@ def test_least_squares_and_covariance_closed_form(gain_data):
     assert "Fit to estimation data" in str(m)
 
 
-@pytest.mark.parametrize("nominal", ["zero", "model"])
+@pytest.mark.parametrize("nominal", [pytest.param("zero", marks=pytest.mark.slow), "model"])
 def test_regularization_closed_form(gain_data, nominal):
     # Σ(y − θu)² + λ(θ − θ*)²  ⇒  θ̂ = (Σuy + λθ*) / (Σu² + λ)   (the toolbox's regularised
     # criterion, prior θ ~ N(θ*, σ²/λ))
@@ -114,6 +114,7 @@ def test_recovers_parameters_and_initial_states_multi_experiment(pendulum_data):
     assert np.isnan(m2.report.parameter_std["c"])
 
 
+@pytest.mark.slow
 def test_initial_model_failure_is_reported_with_time():
     def blowup(t, x, u, p, args):
         return p["k"] * x**2 + u, x

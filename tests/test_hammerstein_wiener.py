@@ -114,6 +114,7 @@ def test_ekf_likelihood_equals_exact_gaussian_for_a_linear_chain():
     np.testing.assert_allclose(ll, exact, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_process_noise_estimate_recovers_input_disturbance():
     rng = np.random.default_rng(8)
     N, q0, r0 = 4000, 0.05, 0.01

@@ -303,6 +303,7 @@ def test_ekf_on_the_state_form_reproduces_the_one_step_predictor(wavelet_model, 
     np.testing.assert_allclose(res.predicted_states[1:, 0], val.y[D:300 - 1, 0], atol=1e-8)
 
 
+@pytest.mark.slow
 def test_linear_start_and_output_limits(est, val):
     regs = [nlid.LinearRegressor(["y", "u"], [1, 2])]
     kw = dict(focus="simulation", search="lm", max_iter=2, progress=False)
@@ -331,6 +332,7 @@ def test_linear_start_and_output_limits(est, val):
         nlid.nlarx(est, regs, nlid.LinearFcn(), init="zero", progress=False)
 
 
+@pytest.mark.slow
 def test_two_outputs_and_time_series():
     rng = np.random.default_rng(0)
     N = 400

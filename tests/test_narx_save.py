@@ -134,7 +134,8 @@ def _assert_same_model(m, m2, data) -> None:
         np.testing.assert_array_equal(np.asarray(v2), np.asarray(v1))
 
 
-@pytest.mark.parametrize("name", ["wave", "sig", "mlp"])
+@pytest.mark.parametrize("name", ["wave"] + [pytest.param(n, marks=pytest.mark.slow)
+                                             for n in ("sig", "mlp")])
 def test_round_trip_is_exact(models, val, tmp_path, name):
     m = models[name]
     path = m.save(tmp_path / f"{name}.nlid")

@@ -249,7 +249,8 @@ def _filter_case(Ts):
 
 
 @pytest.mark.parametrize("case", [
-    "discrete-ekf", "discrete-ukf", pytest.param("continuous-ekf", marks=pytest.mark.slow),
+    "discrete-ekf", pytest.param("discrete-ukf", marks=pytest.mark.slow),
+    pytest.param("continuous-ekf", marks=pytest.mark.slow),
     pytest.param("discrete-pf", marks=pytest.mark.slow),
 ])
 def test_state_space_drives_the_estimators(case):
