@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._batched_linalg import bmm
 from ._common import (
     STATUS_INNOVATION,
     chol_checked,
@@ -78,6 +79,7 @@ def ekf_predict(
     args: tuple,
     yc: jax.Array,
     g: jax.Array,
+    batched: bool = False,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """One EKF time update.
 
@@ -89,11 +91,14 @@ def ekf_predict(
         u: input at this step; args: extra arguments of ``f``/``h``.
         yc: the measurement used at this step (anything finite when ``g = 0``).
         g: 1.0 if a correction with ``yc`` happened at this step (use ``f̃``, ``Q̃``), else 0.0.
+        batched: the step runs under ``vmap`` over many filters: matrix products as ``dot``
+            (see ``_batched_linalg``) instead of the single filter's multiply-and-sum.
 
     Returns:
         ``x(k+1|k)``, ``P(k+1|k)``, the cross-covariance ``Cov(x_k, x_{k+1}) = P Fᵀ`` (for the
         RTS smoother) and a status code.
     """
+    mul = bmm if batched else mm
     if state.additive:
         def ft(xx: jax.Array) -> jax.Array:
             out = state(xx, u, None, args)
@@ -120,9 +125,9 @@ def ekf_predict(
         else:
             F = jacobian(lambda xx: state(xx, u, w0, args), x, state.method)
             G = jacobian(lambda ww: state(x, u, ww, args), w0, state.method)
-        Qe = mm(mm(G, noise.Q), G.T)
-    cross = mm(P, F.T)
-    Pn = symmetrize(mm(F, cross) + Qe)
+        Qe = mul(mul(G, noise.Q), G.T)
+    cross = mul(P, F.T)
+    Pn = symmetrize(mul(F, cross) + Qe)
     return xn, Pn, cross, finite_status(xn, Pn)
 
 
@@ -135,19 +140,24 @@ def ekf_correct(
     u: jax.Array,
     args: tuple,
     jitter: jax.Array | float = 0.0,
+    batched: bool = False,
 ) -> tuple[jax.Array, jax.Array, GaussInfo]:
-    """One EKF measurement update (Joseph form). Returns ``x(k|k)``, ``P(k|k)`` and the info."""
+    """One EKF measurement update (Joseph form). Returns ``x(k|k)``, ``P(k|k)`` and the info.
+
+    ``batched``: as for :func:`ekf_predict`.
+    """
+    mul = bmm if batched else mm
     z, H, M = _meas_linearize(meas, x, u, args)
-    Re = noise.R if M is None else mm(mm(M, noise.R), M.T)
-    Pxy = mm(P, H.T)
-    Pyy = symmetrize(mm(H, Pxy) + Re)
+    Re = noise.R if M is None else mul(mul(M, noise.R), M.T)
+    Pxy = mul(P, H.T)
+    Pyy = symmetrize(mul(H, Pxy) + Re)
     Ly, ok = chol_checked(Pyy, jitter)
     K = chol_solve(Ly, Pxy.T).T
     e = y - z
     xn = x + K @ e
-    A = jnp.eye(x.shape[0]) - mm(K, H)
+    A = jnp.eye(x.shape[0]) - mul(K, H)
     # Joseph form (I − K H) P (I − K H)ᵀ + K R Kᵀ: a sum of PSD terms, unlike P − K Pxyᵀ.
-    Pn = symmetrize(mm(mm(A, P), A.T) + mm(mm(K, Re + jitter * jnp.eye(Re.shape[0])), K.T))
+    Pn = symmetrize(mul(mul(A, P), A.T) + mul(mul(K, Re + jitter * jnp.eye(Re.shape[0])), K.T))
     ll = gauss_loglik(e, Ly)
     status = jnp.where(ok, finite_status(xn, Pn), STATUS_INNOVATION).astype(jnp.int32)
     return xn, Pn, GaussInfo(e, Pyy, ll, status)
@@ -166,6 +176,8 @@ class EKFCore:
     state: StateSpec
     meas: MeasSpec
     correlated: bool
+    # Run under vmap over a fleet (products as dot; see _batched_linalg).
+    batched: bool = False
 
     kind = "ekf"
     has_output = True
@@ -180,7 +192,7 @@ class EKFCore:
                 g: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
         decor = self.meas if self.correlated else None
         x, P, cross, status = ekf_predict(self.state, decor, params.snoise, st[0], st[1], u, args,
-                                          yc, g)
+                                          yc, g, self.batched)
         return (x, P), cross, status
 
     def correct(self, params: EKFParams, st: Any, y: jax.Array, u: jax.Array, args: tuple,
@@ -188,7 +200,8 @@ class EKFCore:
                 ) -> tuple[Any, GaussInfo]:
         meas = self.meas if meas is None else meas
         mnoise = params.mnoise if mnoise is None else mnoise
-        x, P, info = ekf_correct(meas, mnoise, st[0], st[1], y, u, args, params.jitter)
+        x, P, info = ekf_correct(meas, mnoise, st[0], st[1], y, u, args, params.jitter,
+                                 self.batched)
         return (x, P), info
 
     def output(self, params: EKFParams, st: Any, u: jax.Array, args: tuple) -> jax.Array:

@@ -18,6 +18,7 @@ error names the first difference.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -171,6 +172,28 @@ def make_fleet(models: Sequence[Any], kind: str, **options: Any) -> FilterFleet:
     return FilterFleet(units, lifted, forms, nu)
 
 
+def _nonsingular(M: np.ndarray) -> bool:
+    lam = np.linalg.eigvalsh(0.5 * (M + M.T))
+    return bool(lam.size) and lam[0] > 1e-10 * max(lam[-1], np.finfo(float).tiny)
+
+
+def _batched_core(units: list[Any]) -> Any:
+    """The units' (shared) filter core, switched to the code that is fast under ``vmap``.
+
+    EKF: matrix products as batched ``dot``. UKF: predicted square-root factors by Cholesky of
+    the Gram matrix instead of one QR per unit, where every unit's process-noise factor is
+    nonsingular (which makes that Gram matrix positive definite); otherwise the QR stays.
+    """
+    core = units[0].core
+    if core.kind == "ekf":
+        return dataclasses.replace(core, batched=True)
+    if core.kind == "ukf" and core.state.additive:
+        noises = [u.core_params.snoise for u in units]
+        if all(_nonsingular(np.asarray(n.Q)) and _nonsingular(np.asarray(n.Qt)) for n in noises):
+            return dataclasses.replace(core, gram=True)
+    return core
+
+
 def _fleet_step(core: Any, params: Any, st: Any, y: jax.Array, u: jax.Array, args: tuple
                 ) -> tuple[Any, jax.Array, jax.Array]:
     """One unit's step: correct with ``y`` (skipped on NaN), then predict (vmapped)."""
@@ -217,7 +240,7 @@ class FilterFleet:
         self.n_units = len(units)
         self.nx, self.ny, self.nu = units[0].nx, units[0].ny, int(nu)
         self.kind = units[0].core.kind
-        self._core = units[0].core
+        self._core = _batched_core(units)
         self._params = _stack([u.core_params for u in units])
         self._mnoise = _stack([u.measurement_model(None)[1] for u in units])
         # The units' current states (stacked), unless a subset passes its own.

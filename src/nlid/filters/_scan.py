@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from ._common import cached_jit, zero_info
 from ._protocols import FilterCore
 
-__all__ = ["ChunkStats", "compiled_run", "MAX_UNROLL"]
+__all__ = ["ChunkStats", "compiled_run", "MAX_UNROLL", "TILE", "tiled"]
 
 
 def _scan_impl(core: FilterCore, meas_static: tuple, keep_cross: bool, keep_cov: bool, params: Any,
@@ -247,6 +247,55 @@ def compiled_run(core: FilterCore, meas_static: tuple, keep_cross: bool, keep_co
                 return st, _chunk_stats(core, outs, Y)
             return outs
 
-        return run if axes is None else jax.vmap(run, in_axes=axes)
+        return run if axes is None else tiled(jax.vmap(run, in_axes=axes), axes, tile)
 
-    return cached_jit((core, "run", meas_static, keep_cross, keep_cov, blocked, axes, mode), build)
+    tile = TILE if axes is not None else None
+    return cached_jit((core, "run", meas_static, keep_cross, keep_cov, blocked, axes, mode, tile),
+                      build)
+
+
+# Units per tile of a batched run. A filter's working set is a few (nx, nx) matrices per unit:
+# over a whole fleet of 1,000 units of 14 states they no longer fit in the CPU's caches and every
+# step streams them from memory, so the batch is run tile by tile, each tile through the whole
+# record (measured on the 14-state benchmark model: 3-4x more filter-steps/s at 128 units a tile
+# than at 1,000 in one).
+TILE = 128
+
+
+def tiled(fn: Any, axes: tuple, tile: int = TILE) -> Any:
+    """``fn`` (a ``vmap``-ed function, batch axis 0 where ``axes`` says 0) run tile by tile.
+
+    The batch is cut into tiles of ``tile`` members (the last one padded with copies of the
+    first member, whose results are dropped) that run one after another (``lax.map``); each
+    member's computation is the same as in ``fn``. Batches of at most ``tile`` members call
+    ``fn`` directly.
+    """
+    def run(*args: Any) -> Any:
+        flat, treedef = jax.tree_util.tree_flatten(args)
+        # The vmap axes are a prefix of the arguments' tree: one axis (-1: none) per leaf.
+        in_ax = jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+            lambda ax, a: jax.tree_util.tree_map(lambda _: -1 if ax is None else ax, a),
+            axes, args, is_leaf=lambda a: a is None))
+        sizes = {leaf.shape[0] for leaf, ax in zip(flat, in_ax, strict=True) if ax == 0}
+        n = sizes.pop() if sizes else 0
+        if n <= tile:
+            return fn(*args)
+        nt = -(-n // tile)
+        pad = nt * tile - n
+
+        def cut(a: jax.Array) -> jax.Array:
+            if pad:
+                a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])])
+            return a.reshape((nt, tile) + a.shape[1:])
+
+        batched = [cut(a) for a, ax in zip(flat, in_ax, strict=True) if ax == 0]
+
+        def one(parts: list) -> Any:
+            it = iter(parts)
+            leaves = [next(it) if ax == 0 else a for a, ax in zip(flat, in_ax, strict=True)]
+            return fn(*jax.tree_util.tree_unflatten(treedef, leaves))
+
+        out = jax.lax.map(one, batched)
+        return jax.tree_util.tree_map(lambda o: o.reshape((nt * tile,) + o.shape[2:])[:n], out)
+
+    return run

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
+from ._batched_linalg import tria_gram
 from ._common import (
     STATUS_INNOVATION,
     chol_checked,
@@ -93,8 +94,13 @@ def ukf_predict(
     yc: jax.Array,
     g: jax.Array,
     ut: tuple[float, float, float],
+    gram: bool = False,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """One square-root UKF time update; ``ut = (alpha, beta, kappa)``.
+
+    ``gram``: the predicted factor as the Cholesky factor of ``A Aᵀ`` instead of by QR of
+    ``Aᵀ`` (faster under ``vmap``; only for additive noise with a nonsingular factor of ``Q``,
+    which makes ``A Aᵀ`` positive definite).
 
     Returns ``x(k+1|k)``, the factor ``L(k+1|k)``, ``Cov(x_k, x_{k+1})`` and a status code.
     """
@@ -126,7 +132,7 @@ def ukf_predict(
     m = W * jnp.sum(d, axis=0)
     xn = Y[0] + m
     A = jnp.concatenate([np.sqrt(W) * d.T, np.sqrt(gam) * m[:, None], *extra], axis=1)
-    Ln = tria(A)
+    Ln = tria_gram(A) if gram and extra else tria(A)
     # Cov(x_k, x_{k+1}): the sigma set of x is symmetric, so its mean offset is zero and the
     # (β − α²) term vanishes.
     cross = W * (dx.T @ d)
@@ -214,6 +220,8 @@ class UKFCore:
     alpha: float = 1e-3
     beta: float = 2.0
     kappa: float = 0.0
+    # Predicted factors by Cholesky of the Gram matrix (fleets whose Q factors are nonsingular).
+    gram: bool = False
 
     kind = "ukf"
     has_output = True
@@ -233,7 +241,7 @@ class UKFCore:
                 g: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
         decor = self.meas if self.correlated else None
         x, L, cross, status = ukf_predict(self.state, decor, params.snoise, st[0], st[1], u, args,
-                                          yc, g, self.ut)
+                                          yc, g, self.ut, self.gram)
         return (x, L), cross, status
 
     def correct(self, params: UKFParams, st: Any, y: jax.Array, u: jax.Array, args: tuple,
