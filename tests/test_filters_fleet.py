@@ -165,3 +165,34 @@ def test_fleet_summaries_of_unequal_records(fleet_case):
         np.testing.assert_allclose(s.final_state, r.states[-1], atol=1e-12)
         np.testing.assert_allclose(s.final_covariance, r.covariances[-1], atol=1e-12)
         assert s.log_likelihood == pytest.approx(r.log_likelihood, abs=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
+def test_tiled_fleet_run_equals_one_at_a_time(fleet_case, monkeypatch, kind):
+    """Fleets larger than a tile run tile by tile (the last tile padded): same results."""
+    monkeypatch.setattr(nlid.filters._scan, "TILE", 2)
+    forms, data = fleet_case
+    opts = {"n_particles": 32} if kind == "pf" else {}
+    fleet = nlid.estimator(forms, kind, **opts)
+    res = nlid.run_filter(fleet, data, correct_every=3)
+    summ = nlid.run_filter(fleet, data, correct_every=3, store="none", chunk_size=30)
+    tol = 1e-12 if kind != "ukf" else 1e-7
+    for i in range(B):
+        if kind == "pf":
+            opts["key"] = jax.random.fold_in(jax.random.PRNGKey(0), i)
+        one = nlid.run_filter(nlid.estimator(forms[i], kind, **opts), data[i], correct_every=3)
+        np.testing.assert_allclose(res[i].states, one.states, atol=tol)
+        np.testing.assert_allclose(res[i].covariances, one.covariances, atol=tol)
+        np.testing.assert_allclose(summ[i].final_state, one.states[-1], atol=tol)
+        assert summ[i].log_likelihood == pytest.approx(one.log_likelihood, abs=1e-6)
+
+
+def test_fleet_cores_use_the_batched_algebra(fleet_case):
+    forms, _ = fleet_case
+    assert nlid.estimator(forms, "ekf").core.batched
+    assert not nlid.estimator(forms[0], "ekf").core.batched
+    assert nlid.estimator(forms, "ukf").core.gram
+    # A singular Q keeps the QR-based factor (its Gram matrix may be singular).
+    sing = [nlid.StateSpaceForm(f=ss.f, h=ss.h, nx=2, nu=1, Q=np.diag([1e-3, 0.0]), R=ss.R,
+                                x0=ss.x0) for ss in forms]
+    assert not nlid.estimator(sing, "ukf").core.gram

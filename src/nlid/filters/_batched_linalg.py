@@ -41,16 +41,17 @@ def bmm(A: jax.Array, B: jax.Array) -> jax.Array:
     return A @ B
 
 
-def tria_gram(A: jax.Array) -> jax.Array:
-    """The lower Cholesky factor ``L`` of ``A Aᵀ`` (n, n), for ``A`` of shape (n, m).
+def tria_gram(A: jax.Array, C: jax.Array | None = None) -> jax.Array:
+    """The lower Cholesky factor ``L`` (n, n) of ``A Aᵀ + C``, for ``A`` of shape (n, m).
 
-    The same ``L Lᵀ = A Aᵀ`` as :func:`nlid.filters._common.tria` (to rounding; this ``L`` has a
-    positive diagonal, a QR factor may differ from it by column signs), but only for a positive
-    definite ``A Aᵀ``: a rank-deficient ``A`` gives NaN. The caller uses it where a full-rank
-    block of ``A`` (a nonsingular process-noise factor) guarantees that.
+    With ``C = Lc Lcᵀ`` this is the same ``L Lᵀ`` as :func:`nlid.filters._common.tria` of
+    ``[A, Lc]`` (to rounding; this ``L`` has a positive diagonal, a QR factor may differ from it
+    by column signs), but only for a positive definite result: a singular ``A Aᵀ + C`` gives
+    NaN. The caller uses it where ``C`` is positive definite (a nonsingular process noise).
 
     Args:
         A: (n, m) array.
+        C: (n, n) symmetric positive semi-definite matrix added to the Gram matrix, or ``None``.
 
     Returns:
         The (n, n) lower-triangular factor.
@@ -60,4 +61,5 @@ def tria_gram(A: jax.Array) -> jax.Array:
         >>> float(tria_gram(jnp.array([[3.0, 4.0]]))[0, 0])
         5.0
     """
-    return jnp.linalg.cholesky(A @ A.T)
+    G = A @ A.T
+    return jnp.linalg.cholesky(G if C is None else G + C)

@@ -257,9 +257,9 @@ def compiled_run(core: FilterCore, meas_static: tuple, keep_cross: bool, keep_co
 # Units per tile of a batched run. A filter's working set is a few (nx, nx) matrices per unit:
 # over a whole fleet of 1,000 units of 14 states they no longer fit in the CPU's caches and every
 # step streams them from memory, so the batch is run tile by tile, each tile through the whole
-# record (measured on the 14-state benchmark model: 3-4x more filter-steps/s at 128 units a tile
-# than at 1,000 in one).
-TILE = 128
+# record (measured on the 14-state benchmark model, 1,000 units: 2.1 us per EKF unit-step at 32
+# units a tile, 2.6 at 128, 9.8 at 1,000 in one; UKF 6.3, 9.5, 12.4 us).
+TILE = 32
 
 
 def tiled(fn: Any, axes: tuple, tile: int = TILE) -> Any:

@@ -120,6 +120,7 @@ def ukf_predict(
         dx = X[1:] - X[0]
         Lqe = noise.Lq if decor is None else g * noise.Lqt + (1.0 - g) * noise.Lq
         extra = [Lqe]
+        Qe = noise.Q if decor is None else g * noise.Qt + (1.0 - g) * noise.Q
     else:
         nw = state.nw
         sc, W, gam = ut_constants(nx + nw, alpha, beta, kappa)
@@ -131,8 +132,9 @@ def ukf_predict(
     d = Y[1:] - Y[0]
     m = W * jnp.sum(d, axis=0)
     xn = Y[0] + m
-    A = jnp.concatenate([np.sqrt(W) * d.T, np.sqrt(gam) * m[:, None], *extra], axis=1)
-    Ln = tria_gram(A) if gram and extra else tria(A)
+    A = jnp.concatenate([np.sqrt(W) * d.T, np.sqrt(gam) * m[:, None]], axis=1)
+    # gram: the Cholesky factor of A Aᵀ + Q, positive definite for a nonsingular Q.
+    Ln = tria_gram(A, Qe) if gram and extra else tria(jnp.concatenate([A, *extra], axis=1))
     # Cov(x_k, x_{k+1}): the sigma set of x is symmetric, so its mean offset is zero and the
     # (β − α²) term vanishes.
     cross = W * (dx.T @ d)
