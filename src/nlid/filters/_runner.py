@@ -209,8 +209,11 @@ def _plan(filt: OnlineFilter, correct_every: int, measurements: Any, ny: int, nu
     core = filt.core
     every = int(correct_every)
     # The filter's own measurement at a fixed rate: the blocked scan (compiled per rate). Not
-    # for the particle filter, whose large carried state made it slower.
-    blocked = (every if measurements is None and core.kind in ("ekf", "ukf")
+    # for a single particle filter, whose large carried state made it slower; but for a fleet
+    # of them: under vmap the per-step scan's skipped corrections (a cond on each unit's data)
+    # become selects that compute the correction and resampling at every sample.
+    fleet = getattr(filt, "n_units", None) is not None
+    blocked = (every if measurements is None and (core.kind in ("ekf", "ukf") or fleet)
                and every <= MAX_UNROLL else None)
     period = math.lcm(*(int(e) for e, _ in rates))
     rates = tuple((jnp.asarray(e, jnp.int32), jnp.asarray(o, jnp.int32)) for e, o in rates)
