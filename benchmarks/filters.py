@@ -468,6 +468,37 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
 
 
+def fleet_floor_rate(fleet: object, U: np.ndarray, sigma_f_only: bool, repeats: int) -> float:
+    """Unit-steps/s of the fleet's predict alone (or, ``sigma_f_only``, of ``f`` at the 2n+1
+    sigma points alone) on one tile of units, as the fleet run computes it (vmap over the tile)."""
+    from nlid.filters._scan import TILE
+
+    core, nt = fleet.core, min(TILE, fleet.n_units)
+    take = lambda a: a[:nt]  # noqa: E731
+    params = jax.tree_util.tree_map(take, fleet.core_params)
+    st0 = jax.tree_util.tree_map(take, fleet.core_state)
+    args = tuple(take(a) for a in fleet.unit_args)
+    us = jnp.asarray(U[:nt])
+    zy, zg = jnp.zeros(fleet.ny), jnp.zeros(())
+
+    def unit(p, s, uu, a):
+        def body(s, u):
+            if sigma_f_only:
+                x, L = s
+                D = 0.03 * L.T
+                X = jnp.concatenate([x[None], x[None] + D, x[None] - D])
+                Y = jax.vmap(lambda xx: core.state(xx, u, None, a))(X)
+                return (Y[0], L + 1e-9 * Y[1:1 + L.shape[0]]), None
+            return core.predict(p, s, u, a, zy, zg)[0], None
+
+        return jax.lax.scan(body, s, uu)[0]
+
+    fn = jax.jit(jax.vmap(unit))
+    jax.block_until_ready(fn(params, st0, us, args))
+    t, _ = best_time(lambda: jax.block_until_ready(fn(params, st0, us, args)), repeats)
+    return nt * us.shape[1] / t
+
+
 def fleet_section(m: dict, opts: argparse.Namespace) -> None:
     """Filter-steps/s of EKF, UKF and PF fleets against filterpy's loop (one filter at a time)."""
     nb, n = opts.fleet_units, opts.fleet_samples
@@ -510,6 +541,13 @@ def fleet_section(m: dict, opts: argparse.Namespace) -> None:
                      f"{ours / theirs:.0f}x"))
         rows.append((f"{kind.upper()} fleet, store='states'", f"{nb * n / ts:,.0f}", "",
                      f"{tfp / ts:.0f}x"))
+        floor = fleet_floor_rate(fleet, U, False, opts.repeats)
+        rows.append((f"  floor: {kind.upper()} predict alone", f"{floor:,.0f}", "",
+                     f"{floor / theirs:.0f}x"))
+        if kind == "ukf":
+            fl = fleet_floor_rate(fleet, U, True, opts.repeats)
+            rows.append((f"  floor: f at the {2 * NX + 1} sigma points alone", f"{fl:,.0f}", "",
+                         f"{fl / theirs:.0f}x"))
         print(f"  {kind}: build {build:.1f} s, first run (compile) {first:.1f} s; peak RSS "
               f"{rss0:.0f} MB before, {rss_none:.0f} MB after store='none', {rss_states:.0f} MB "
               f"after store='states' (states + predictions: "
@@ -534,7 +572,8 @@ def fleet_section(m: dict, opts: argparse.Namespace) -> None:
     for r in rows:
         print(f"{r[0]:{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]}")
     print(f"filterpy: its loop over the first {nfp} unit(s), timed in this run and extrapolated "
-          f"per unit to {nb:,} units; PF fleet on {npn:,} samples.")
+          f"per unit to {nb:,} units; PF fleet on {npn:,} samples. Floors: the named part of a "
+          "step alone, every sample, on one tile of units as the fleet run batches them.")
 
 
 def main() -> None:

@@ -18,7 +18,6 @@ temporaries over the tile do not stay in cache).
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 
 __all__ = ["bmm", "tria_gram"]
 
@@ -62,4 +61,5 @@ def tria_gram(A: jax.Array, C: jax.Array | None = None) -> jax.Array:
         5.0
     """
     G = A @ A.T
-    return jnp.linalg.cholesky(G if C is None else G + C)
+    # Only the lower triangle is read (no symmetrising pass: measured 20 % of the factor's cost).
+    return jax.lax.linalg.cholesky(G if C is None else G + C, symmetrize_input=False)

@@ -265,10 +265,10 @@ TILE = 32
 def tiled(fn: Any, axes: tuple, tile: int = TILE) -> Any:
     """``fn`` (a ``vmap``-ed function, batch axis 0 where ``axes`` says 0) run tile by tile.
 
-    The batch is cut into tiles of ``tile`` members (the last one padded with copies of the
-    first member, whose results are dropped) that run one after another (``lax.map``); each
-    member's computation is the same as in ``fn``. Batches of at most ``tile`` members call
-    ``fn`` directly.
+    The batch is cut into equal tiles of at most ``tile`` members (the last one padded with
+    copies of the first member, whose results are dropped) that run one after another
+    (``lax.map``); each member's computation is the same as in ``fn``. Batches of at most
+    ``tile`` members call ``fn`` directly.
     """
     def run(*args: Any) -> Any:
         flat, treedef = jax.tree_util.tree_flatten(args)
@@ -281,12 +281,13 @@ def tiled(fn: Any, axes: tuple, tile: int = TILE) -> Any:
         if n <= tile:
             return fn(*args)
         nt = -(-n // tile)
-        pad = nt * tile - n
+        size = -(-n // nt)  # tiles of equal size, at most `tile`: least padding
+        pad = nt * size - n
 
         def cut(a: jax.Array) -> jax.Array:
             if pad:
                 a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])])
-            return a.reshape((nt, tile) + a.shape[1:])
+            return a.reshape((nt, size) + a.shape[1:])
 
         batched = [cut(a) for a, ax in zip(flat, in_ax, strict=True) if ax == 0]
 
@@ -296,6 +297,6 @@ def tiled(fn: Any, axes: tuple, tile: int = TILE) -> Any:
             return fn(*jax.tree_util.tree_unflatten(treedef, leaves))
 
         out = jax.lax.map(one, batched)
-        return jax.tree_util.tree_map(lambda o: o.reshape((nt * tile,) + o.shape[2:])[:n], out)
+        return jax.tree_util.tree_map(lambda o: o.reshape((nt * size,) + o.shape[2:])[:n], out)
 
     return run
