@@ -470,7 +470,9 @@ def _peak_rss_mb() -> float:
 
 def fleet_floor_rate(fleet: object, U: np.ndarray, sigma_f_only: bool, repeats: int) -> float:
     """Unit-steps/s of the fleet's predict alone (or, ``sigma_f_only``, of ``f`` at the 2n+1
-    sigma points alone) on one tile of units, as the fleet run computes it (vmap over the tile)."""
+    sigma points alone) on one tile of units, as the fleet run computes it (vmap over the tile,
+    the loop unrolled ``EVERY`` times): what the run would reach without corrections, stores or
+    anything else."""
     from nlid.filters._scan import TILE
 
     core, nt = fleet.core, min(TILE, fleet.n_units)
@@ -491,7 +493,8 @@ def fleet_floor_rate(fleet: object, U: np.ndarray, sigma_f_only: bool, repeats: 
                 return (Y[0], L + 1e-9 * Y[1:1 + L.shape[0]]), None
             return core.predict(p, s, u, a, zy, zg)[0], None
 
-        return jax.lax.scan(body, s, uu)[0]
+        # Unrolled like the fleet run's blocked scan (EVERY steps a loop iteration).
+        return jax.lax.scan(body, s, uu, unroll=EVERY)[0]
 
     fn = jax.jit(jax.vmap(unit))
     jax.block_until_ready(fn(params, st0, us, args))

@@ -42,13 +42,18 @@ def fleet_case():
     return forms, data
 
 
+# tile None: the fleet fits one tile; 2: it runs tile by tile, the last tile padded.
+@pytest.mark.parametrize("tile", [None, 2])
 @pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
-def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
+def test_fleet_run_equals_one_at_a_time(fleet_case, monkeypatch, kind, tile):
+    if tile is not None:
+        monkeypatch.setattr(nlid.filters._scan, "TILE", tile)
     forms, data = fleet_case
     opts = {"n_particles": 64} if kind == "pf" else {}
     fleet = nlid.estimator(forms, kind, **opts)
     assert isinstance(fleet, nlid.FilterFleet) and fleet.n_units == B
     res = nlid.run_filter(fleet, data, correct_every=3)
+    summ = nlid.run_filter(fleet, data, correct_every=3, store="none", chunk_size=30)
     tol = 1e-12 if kind != "ukf" else 1e-7  # UKF: the α = 1e-3 weights amplify rounding
     for i in range(B):
         if kind == "pf":
@@ -57,6 +62,8 @@ def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
         np.testing.assert_allclose(res[i].states, one.states, atol=tol)
         np.testing.assert_allclose(res[i].covariances, one.covariances, atol=tol)
         assert res[i].log_likelihood == pytest.approx(one.log_likelihood, abs=1e-6)
+        np.testing.assert_allclose(summ[i].final_state, one.states[-1], atol=tol)
+        assert summ[i].log_likelihood == pytest.approx(one.log_likelihood, abs=1e-6)
     # The units really differ (different parameters and noise give different estimates).
     assert np.abs(res[0].states - res[1].states).max() > 1e-3
 
@@ -165,26 +172,6 @@ def test_fleet_summaries_of_unequal_records(fleet_case):
         np.testing.assert_allclose(s.final_state, r.states[-1], atol=1e-12)
         np.testing.assert_allclose(s.final_covariance, r.covariances[-1], atol=1e-12)
         assert s.log_likelihood == pytest.approx(r.log_likelihood, abs=1e-9)
-
-
-@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf"])
-def test_tiled_fleet_run_equals_one_at_a_time(fleet_case, monkeypatch, kind):
-    """Fleets larger than a tile run tile by tile (the last tile padded): same results."""
-    monkeypatch.setattr(nlid.filters._scan, "TILE", 2)
-    forms, data = fleet_case
-    opts = {"n_particles": 32} if kind == "pf" else {}
-    fleet = nlid.estimator(forms, kind, **opts)
-    res = nlid.run_filter(fleet, data, correct_every=3)
-    summ = nlid.run_filter(fleet, data, correct_every=3, store="none", chunk_size=30)
-    tol = 1e-12 if kind != "ukf" else 1e-7
-    for i in range(B):
-        if kind == "pf":
-            opts["key"] = jax.random.fold_in(jax.random.PRNGKey(0), i)
-        one = nlid.run_filter(nlid.estimator(forms[i], kind, **opts), data[i], correct_every=3)
-        np.testing.assert_allclose(res[i].states, one.states, atol=tol)
-        np.testing.assert_allclose(res[i].covariances, one.covariances, atol=tol)
-        np.testing.assert_allclose(summ[i].final_state, one.states[-1], atol=tol)
-        assert summ[i].log_likelihood == pytest.approx(one.log_likelihood, abs=1e-6)
 
 
 def test_fleet_cores_use_the_batched_algebra(fleet_case):

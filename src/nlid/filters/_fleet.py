@@ -3,8 +3,10 @@
 A plant with hundreds of identical drives, each with its own identified parameters and its own
 stream, needs hundreds of filters that differ only in numbers. A :class:`FilterFleet` holds them
 as one filter core whose parameters, states and function constants carry a leading unit axis:
-:func:`nlid.run_filter` runs all units as one ``vmap``-ed ``lax.scan``, and :meth:`step`
-advances every unit with one compiled call, so the fixed cost of a step is shared by the fleet.
+:func:`nlid.run_filter` runs all units as one compiled ``vmap``-ed ``lax.scan`` (over tiles of
+units, see ``_scan.tiled``), and :meth:`step` advances every unit with one compiled call, so the
+fixed cost of a step is shared by the fleet. The shared core is switched to the algebra that is
+fast under ``vmap`` (``_batched_linalg``).
 
 What may differ between units: the initial state and covariance, ``Q``, ``R``, ``S``, and every
 floating-point array that ``f`` and ``h`` capture (the identified parameters of a model). The
