@@ -528,8 +528,9 @@ def fleet_section(m: dict, opts: argparse.Namespace) -> None:
         tb, _ = best_time(lambda fleet=fleet: nlid.run_filter(fleet, (Y, U), correct_every=EVERY,
                                                               store="none"), opts.repeats)
         rss_none = _peak_rss_mb()
+        # Two calls: the first compiles the run that keeps histories (not the one above).
         ts, _ = best_time(lambda fleet=fleet: nlid.run_filter(fleet, (Y, U), correct_every=EVERY,
-                                                              store="states"), 1)
+                                                              store="states"), 2)
         rss_states = _peak_rss_mb()
         # filterpy: one filter after another, on the first units (its cost is per unit).
         t0 = time.perf_counter()
@@ -544,13 +545,11 @@ def fleet_section(m: dict, opts: argparse.Namespace) -> None:
                      f"{ours / theirs:.0f}x"))
         rows.append((f"{kind.upper()} fleet, store='states'", f"{nb * n / ts:,.0f}", "",
                      f"{tfp / ts:.0f}x"))
-        floor = fleet_floor_rate(fleet, U, False, opts.repeats)
-        rows.append((f"  floor: {kind.upper()} predict alone", f"{floor:,.0f}", "",
-                     f"{floor / theirs:.0f}x"))
-        if kind == "ukf":
-            fl = fleet_floor_rate(fleet, U, True, opts.repeats)
-            rows.append((f"  floor: f at the {2 * NX + 1} sigma points alone", f"{fl:,.0f}", "",
-                         f"{fl / theirs:.0f}x"))
+        # The EKF's floor: its predict alone; the UKF's: f at its sigma points alone (its whole
+        # predict measured this way came out below the fleet run itself, so it is no floor).
+        fl = fleet_floor_rate(fleet, U, kind == "ukf", opts.repeats)
+        what = "predict alone" if kind == "ekf" else f"f at the {2 * NX + 1} sigma points alone"
+        rows.append((f"  floor: {kind.upper()} {what}", f"{fl:,.0f}", "", f"{fl / theirs:.0f}x"))
         print(f"  {kind}: build {build:.1f} s, first run (compile) {first:.1f} s; peak RSS "
               f"{rss0:.0f} MB before, {rss_none:.0f} MB after store='none', {rss_states:.0f} MB "
               f"after store='states' (states + predictions: "

@@ -98,9 +98,9 @@ def ukf_predict(
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """One square-root UKF time update; ``ut = (alpha, beta, kappa)``.
 
-    ``gram``: the predicted factor as the Cholesky factor of ``A Aᵀ`` instead of by QR of
-    ``Aᵀ`` (faster under ``vmap``; only for additive noise with a nonsingular factor of ``Q``,
-    which makes ``A Aᵀ`` positive definite).
+    ``gram``: the predicted factor as the Cholesky factor of the Gram matrix ``A Aᵀ + Q``
+    instead of by QR of ``[A, L_Q]ᵀ`` (faster under ``vmap``; used for additive noise only, and
+    only where ``Q`` is nonsingular, which makes the Gram matrix positive definite).
 
     Returns ``x(k+1|k)``, the factor ``L(k+1|k)``, ``Cov(x_k, x_{k+1})`` and a status code.
     """
@@ -128,7 +128,7 @@ def ukf_predict(
         Xa = _sigma(jnp.concatenate([x, jnp.zeros(nw)]), La, sc)
         Y = jax.vmap(lambda z: state(z[:nx], u, z[nx:], args))(Xa)
         dx = Xa[1:, :nx] - x
-        extra = []
+        extra, Qe = [], None
     d = Y[1:] - Y[0]
     m = W * jnp.sum(d, axis=0)
     xn = Y[0] + m
