@@ -49,14 +49,20 @@ def _kind_options(kind, n):
     return kind, ({"n_particles": n} if kind == "pf" else {})
 
 
-@pytest.mark.parametrize("kind", ["ekf", "ukf"] + [pytest.param(k, marks=pytest.mark.slow)
-                                                  for k in ("pf", "pf_lin")])
-def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
+# tile None: the fleet fits one tile; 2: it runs tile by tile, the last tile padded.
+@pytest.mark.parametrize("kind, tile", [
+    ("ekf", None), ("ukf", None), ("ekf", 2),
+    *[pytest.param(k, t, marks=pytest.mark.slow)
+      for k, t in (("ukf", 2), ("pf", None), ("pf", 2), ("pf_lin", None))]])
+def test_fleet_run_equals_one_at_a_time(fleet_case, monkeypatch, kind, tile):
+    if tile is not None:
+        monkeypatch.setattr(nlid.filters._scan, "TILE", tile)
     forms, data = fleet_case
     kind, opts = _kind_options(kind, 64)
     fleet = nlid.estimator(forms, kind, **opts)
     assert isinstance(fleet, nlid.FilterFleet) and fleet.n_units == B
     res = nlid.run_filter(fleet, data, correct_every=3)
+    summ = nlid.run_filter(fleet, data, correct_every=3, store="none", chunk_size=30)
     tol = 1e-12 if kind != "ukf" else 1e-7  # UKF: the α = 1e-3 weights amplify rounding
     for i in range(B):
         if kind == "pf":
@@ -65,6 +71,8 @@ def test_fleet_run_equals_one_at_a_time(fleet_case, kind):
         np.testing.assert_allclose(res[i].states, one.states, atol=tol)
         np.testing.assert_allclose(res[i].covariances, one.covariances, atol=tol)
         assert res[i].log_likelihood == pytest.approx(one.log_likelihood, abs=1e-6)
+        np.testing.assert_allclose(summ[i].final_state, one.states[-1], atol=tol)
+        assert summ[i].log_likelihood == pytest.approx(one.log_likelihood, abs=1e-6)
     # The units really differ (different parameters and noise give different estimates).
     assert np.abs(res[0].states - res[1].states).max() > 1e-3
 
@@ -176,3 +184,14 @@ def test_fleet_summaries_of_unequal_records(fleet_case):
         np.testing.assert_allclose(s.final_state, r.states[-1], atol=1e-12)
         np.testing.assert_allclose(s.final_covariance, r.covariances[-1], atol=1e-12)
         assert s.log_likelihood == pytest.approx(r.log_likelihood, abs=1e-9)
+
+
+def test_fleet_cores_use_the_batched_algebra(fleet_case):
+    forms, _ = fleet_case
+    assert nlid.estimator(forms, "ekf").core.batched
+    assert not nlid.estimator(forms[0], "ekf").core.batched
+    assert nlid.estimator(forms, "ukf").core.gram
+    # A singular Q keeps the QR-based factor (its Gram matrix may be singular).
+    sing = [nlid.StateSpaceForm(f=ss.f, h=ss.h, nx=2, nu=1, Q=np.diag([1e-3, 0.0]), R=ss.R,
+                                x0=ss.x0) for ss in forms]
+    assert not nlid.estimator(sing, "ukf").core.gram
