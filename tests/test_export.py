@@ -85,7 +85,7 @@ def _models() -> dict[str, tuple[nlid.NeuralStateSpace, float | None]]:
 
 
 @pytest.mark.parametrize(("which", "weights"), [
-    ("seed", "embed"), ("feedthrough", "npz"),
+    pytest.param("seed", "embed", marks=pytest.mark.slow), ("feedthrough", "npz"),
     pytest.param("ct_tsit5", "embed", marks=pytest.mark.slow),
     pytest.param("seed", "npz", marks=pytest.mark.slow),
     pytest.param("plain", "embed", marks=pytest.mark.slow),

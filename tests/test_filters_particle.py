@@ -104,6 +104,7 @@ def test_ess_ratio_trigger():
     np.testing.assert_allclose(pf2.weights, 1 / 1000)
 
 
+@pytest.mark.slow
 def test_interval_policy_and_multirate_weights():
     pf = _user_pf(500, resampling_policy="interval", resampling_interval=3)
     for k in range(1, 7):

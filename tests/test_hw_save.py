@@ -93,7 +93,8 @@ def _assert_same_model(m, m2, data) -> None:
         np.testing.assert_array_equal(np.asarray(ss2.h(x, u)), np.asarray(ss.h(x, u)))
 
 
-@pytest.mark.parametrize("kind", [pytest.param("arx", marks=pytest.mark.slow), "oe", "hw"])
+@pytest.mark.parametrize("kind", [pytest.param(k, marks=pytest.mark.slow)
+                                  for k in ("arx", "oe")] + ["hw"])
 def test_round_trip_is_exact(kind, tmp_path):
     m = _models()[kind]
     data = _two_input_data() if kind == "arx" else _system_data()

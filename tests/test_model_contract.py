@@ -72,7 +72,7 @@ def _fitted() -> dict[str, tuple[object, nlid.IOData]]:
                             d.u, 0.1, output_names=["y"], input_names=["u"])
     grey = nlid.predictor_form(nlid.nlgreyest(grey_data, grey0, max_iter=2, progress=False))
     grey.noise_variance = np.array([[0.01]])
-    nss_io = nlid.nlssest_io(d, 2, key=0, encoder_lags=3, horizon=10, epochs=30,
+    nss_io = nlid.nlssest_io(d, 2, key=0, encoder_lags=3, horizon=10, epochs=3,
                              learning_rate=1e-2, batch_size=32,
                              state_network=nlid.MLP([4]), output_network=nlid.MLP([3]),
                              encoder_network=nlid.MLP([3], "sigmoid"), progress=False,

@@ -223,6 +223,7 @@ def test_refinement_from_an_existing_model(wavelet_model, est):
     assert wavelet_model.report.focus == "prediction"  # the original is untouched
 
 
+@pytest.mark.slow
 def test_robot_arm_structure_fast(robot_arm_small):
     """The example's structure on the embedded robot data (few iterations; the full run is in
     benchmarks/narx_robot_arm.py)."""

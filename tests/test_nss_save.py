@@ -96,8 +96,8 @@ def _assert_same(m, m2, data) -> None:
         np.testing.assert_array_equal(np.asarray(ss2.h(x, u)), np.asarray(ss.h(x, u)))
 
 
-@pytest.mark.parametrize("kind", ["plain", "feed"] + [pytest.param(k, marks=pytest.mark.slow)
-                                     for k in ("trained", "cont", "adapt")])
+@pytest.mark.parametrize("kind", ["feed"] + [pytest.param(k, marks=pytest.mark.slow)
+                                     for k in ("plain", "trained", "cont", "adapt")])
 def test_round_trip_is_exact(kind, tmp_path):
     m = _models()[kind]
     path = m.save(tmp_path / f"{kind}.nlid")

@@ -253,6 +253,7 @@ def test_csv_given_as_model_file(tmp_path):
     assert "allow_pickle" not in str(exc.value)
 
 
+@pytest.mark.slow
 def test_every_single_bit_flip_is_a_value_error(tmp_path):
     path = ser.save(Dummy({"a": np.arange(3.0)}), tmp_path / "m.nlid")
     raw = bytearray(path.read_bytes())
