@@ -315,6 +315,7 @@ def test_ekf_jacobian_options_agree():
         np.testing.assert_allclose(fd.states, ref.states, atol=tol)
 
 
+@pytest.mark.slow
 def test_multiple_measurements_with_own_rates():
     A, B, C, Q, R, _ = random_system(3, 2, 1, seed=11, correlated=False)
     R = np.diag(np.diag(R))

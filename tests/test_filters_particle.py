@@ -249,7 +249,8 @@ def _precise_system(correlated):
     return A, B, C, Q, R, S, y, u
 
 
-@pytest.mark.parametrize("correlated, regularization", [(True, None), (False, "auto")])
+@pytest.mark.parametrize("correlated, regularization",
+                         [(True, None), pytest.param(False, "auto", marks=pytest.mark.slow)])
 def test_linearized_proposal_is_exact_for_a_linear_model(correlated, regularization):
     """Linear f and h: the linearised proposal is the optimal one, so the particle filter
     converges to the exact Kalman filter (here correcting every 5th sample, NaN skipped) with

@@ -128,6 +128,7 @@ def _narx_data():
     return nlid.IOData(y, u, 0.1, output_names="y", input_names="u")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fcn", [nlid.SigmoidNetwork(3),
                                  pytest.param(nlid.WaveletNetwork(4), marks=pytest.mark.slow)])
 def test_nlarx_multistart_chooses_lowest_cost_and_reproduces(fcn):

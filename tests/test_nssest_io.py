@@ -38,6 +38,7 @@ def _fitted() -> nlid.EncoderStateSpace:
                            learning_rate=1e-2, batch_size=64, **SMALL)
 
 
+@pytest.mark.slow
 def test_linear_system_reaches_the_noise_floor() -> None:
     m = _fitted()
     test = _linear_record(400, noise=0.01, seed=1)  # a new record: the free run generalises

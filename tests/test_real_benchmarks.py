@@ -31,6 +31,7 @@ def _bench():
     return mod
 
 
+@pytest.mark.slow
 def test_cascaded_tanks_test_rmse(shared_data: Path) -> None:
     rb = _bench()
     train, test = nlid.datasets.cascaded_tanks(shared_data / "cascaded_tanks")
