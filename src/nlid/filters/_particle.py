@@ -194,6 +194,13 @@ class PFCore:
     def moments(self, st: PFState) -> tuple[jax.Array, jax.Array]:
         return st.x, st.P
 
+    def _wrap_differences(self, D: jax.Array) -> jax.Array:
+        """Differences of states (rows of ``D``) with the circular coordinates in [-π, π)."""
+        if not self.circular:
+            return D
+        c = jnp.asarray(self.circular)
+        return D.at[:, c].set(_wrap(D[:, c]))
+
     def estimate_moments(self, X: jax.Array, logw: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Weighted estimate ('mean' or 'maxweight') and covariance, circular-aware."""
         w = jnp.exp(logw)
@@ -207,10 +214,7 @@ class PFCore:
                 x = x.at[c].set(ang)
         if not self.covariance:
             return x, jnp.zeros((self.nx, self.nx))
-        D = X - x
-        if self.circular:
-            c = jnp.asarray(self.circular)
-            D = D.at[:, c].set(_wrap(D[:, c]))
+        D = self._wrap_differences(X - x)
         P = (D * w[:, None]).T @ D
         return x, 0.5 * (P + P.T)
 
@@ -281,10 +285,7 @@ class PFCore:
                 f"{lik.label} is a user log-likelihood: use proposal='bootstrap' for it")
         h = lik.loglik.h
         Lr = mnoise.Lr
-        D = st.particles - st.means
-        if self.circular:
-            c = jnp.asarray(self.circular)
-            D = D.at[:, c].set(_wrap(D[:, c]))
+        D = self._wrap_differences(st.particles - st.means)
         V = gaussian_noise(key, (D.shape[0], Lr.shape[0])) @ Lr.T
 
         def one(m: jax.Array, d: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -383,10 +384,7 @@ class PFCore:
         L = V * jnp.sqrt(jnp.clip(lam, 0.0, None))
         h = self.bandwidth
         a = float(np.sqrt(1.0 - h * h))
-        D = xbar - Xr
-        if self.circular:
-            c = jnp.asarray(self.circular)
-            D = D.at[:, c].set(_wrap(D[:, c]))
+        D = self._wrap_differences(xbar - Xr)
         M = Xr + (1.0 - a) * D
         return M + h * gaussian_noise(key, Xr.shape) @ L.T, M, h * h * P
 
