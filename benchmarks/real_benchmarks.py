@@ -18,7 +18,8 @@ from its first 50 / 20 samples, RMSE after them); the candidate with the lowest 
 is re-estimated on the whole training record, and only that model is simulated on the test record.
 
 * Cascaded tanks: NLARX on lagged level and pump voltage (optionally sqrt of the level, the
-  outflow law), simulation focus, LM, output limited to the sensor range 0-10 V.
+  outflow law), simulation focus, LM, output limited to the sensor range 0-10 V; small
+  networks unpenalised, a ten-unit network with a penalty ``λ‖θ‖²`` over a grid of λ.
 * EMPS: the position is the integral of the velocity, so one family of NLARX models the velocity
   ``v(t) = (qm(t) - qm(t-1)) / Ts`` (the position difference) from the force, with simulation
   focus on v; the simulated position is ``qm(0) + Ts * cumsum(v_sim)``. Regressors: v(t-1),
@@ -114,7 +115,17 @@ def cross_validate(c: Candidate, train: nlid.IOData) -> list[float]:
 
 
 # --------------------------------------------------------------------------- cascaded tanks
-def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str) -> Candidate:
+def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0) -> Candidate:
+    """NLARX of the tank-2 level; ``lam`` > 0 adds ``lam ‖θ‖²`` to the simulation loss.
+
+    The record has 1,024 samples: a ten-unit sigmoid network fits the training record to
+    0.11-0.2 V and simulates the test record anywhere from 0.4 to 5.7 V depending on its start;
+    the penalty on the parameters (``nlarx(regularization=lam)``, weights of the normalised
+    regressors) is what makes the larger network generalise. A penalised candidate is one
+    search from nlarx's own start (the linear output-error model, the network grown from zero):
+    random starts reach training errors of 0.06-0.09 V and mean 2-fold hold-out errors of
+    3.5-5.2 V, so the best of several by training cost picks the most overfitted.
+    """
     yn, un = "Tank 2 level", "Pump voltage"
     regs: list[Any] = [nlid.LinearRegressor([yn, un], [list(range(1, na + 1)),
                                                        list(range(1, nb + 1))])]
@@ -123,20 +134,23 @@ def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str) -> Candidate:
         regs.append(nlid.CustomRegressor([yn], [list(range(1, na + 1))],
                                          lambda y: jnp.sqrt(jnp.abs(y) + 0.1), name="sqrt"))
     makers = {"sig3": lambda: nlid.SigmoidNetwork(3), "sig5": lambda: nlid.SigmoidNetwork(5),
-              "wav3": lambda: nlid.WaveletNetwork(3)}
+              "sig10": lambda: nlid.SigmoidNetwork(10), "wav3": lambda: nlid.WaveletNetwork(3)}
 
     def fit(d: nlid.IOData) -> nlid.NonlinearARX:
         # The level sensor reads 0 ... 10 V and saturates at 10 V (overflow): prior knowledge of
         # the sensor, not fitted.
         return nlid.nlarx(d, regs, makers[fcn](), focus="simulation", search="lm", max_iter=50,
                           key=0, output_limits=(0.0, 10.0), progress=False,
-                          n_starts=N_STARTS if fcn.startswith("sig") else 1)
+                          n_starts=N_STARTS if fcn.startswith("sig") and lam == 0 else 1,
+                          regularization=lam if lam > 0 else None)
 
     def score(m: nlid.NonlinearARX, d: nlid.IOData) -> float:
         return _rmse(d.y[50:, 0], sim_from_opening(m, d, 50)[50:])
 
     label = f"NLARX lin({na},{nb}){' + sqrt(y)' if use_sqrt else ''}, {fcn}"
-    if fcn.startswith("sig"):
+    if lam > 0:
+        label += f", λ = {lam:g}, one start (from the linear OE model)"
+    elif fcn.startswith("sig"):
         label += f" best of {N_STARTS} starts"
     return Candidate(label + ", sim. focus, limits 0-10 V", fit, score)
 
@@ -147,11 +161,18 @@ def tanks_search_space() -> list[Candidate]:
         for use_sqrt in (False, True):
             for fcn in ("sig3", "sig5", "wav3"):
                 out.append(tanks_candidate(na, nb, use_sqrt, fcn))
+    for lam in TANKS_LAMBDAS:
+        out.append(tanks_candidate(2, 2, True, "sig10", lam))
     return out
 
 
+# The penalties tried on the ten-unit network (the loss is the mean squared simulation error in
+# V², about 0.04 at the fits reached, so these span 0.03 % to 3 % of it per unit ‖θ‖²).
+TANKS_LAMBDAS = (1e-5, 3e-5, 1e-4, 3e-4, 1e-3)
+
+
 # The winners of ``--search`` (2-fold CV on the halves of the training record).
-TANKS_CHOSEN = dict(na=2, nb=2, use_sqrt=False, fcn="wav3")
+TANKS_CHOSEN = dict(na=2, nb=2, use_sqrt=True, fcn="sig10", lam=3e-5)
 
 
 # --------------------------------------------------------------------------- EMPS
