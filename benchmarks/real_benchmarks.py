@@ -16,6 +16,10 @@ blocked cross-validation inside the training record: fit on the first half and s
 second, fit on the second half and simulate the first (each hold-out scored as the test is: state
 from its first 50 / 20 samples, RMSE after them); the candidate with the lowest mean hold-out RMSE
 is re-estimated on the whole training record, and only that model is simulated on the test record.
+A second rule, reported beside it, is Akaike's final prediction error (FPE) of the same scored
+simulation on the whole training record, ``V (1 + p/N) / (1 - p/N)``: the textbook criterion
+for a long record and a few parameters (EMPS: 24,841 samples, at most 22 parameters), doubtful
+for a short one (tanks: 1,024 samples, up to 87 parameters). Neither rule sees the test record.
 
 * Cascaded tanks: NLARX on lagged level and pump voltage (optionally sqrt of the level, the
   outflow law), simulation focus, LM, output limited to the sensor range 0-10 V; small
@@ -172,7 +176,8 @@ TANKS_LAMBDAS = (1e-5, 3e-5, 1e-4, 3e-4, 1e-3)
 
 
 # The winners of ``--search`` (2-fold CV on the halves of the training record).
-TANKS_CHOSEN = dict(na=2, nb=2, use_sqrt=True, fcn="sig10", lam=3e-5)
+TANKS_CHOSEN = {"cv": dict(na=2, nb=2, use_sqrt=True, fcn="sig10", lam=3e-5),
+                "fpe": dict(na=2, nb=2, use_sqrt=True, fcn="sig5")}
 
 
 # --------------------------------------------------------------------------- EMPS
@@ -244,36 +249,65 @@ def emps_search_space() -> list[Candidate]:
             + [emps_position_candidate(fr, f) for f in ("linear", "sig3") for fr in (False, True)])
 
 
-EMPS_CHOSEN = dict(friction=True, fcn="sig3")
+def emps_any_candidate(family: str, friction: bool, fcn: str) -> Candidate:
+    maker = emps_position_candidate if family == "position" else emps_candidate
+    return maker(friction, fcn)
+
+
+EMPS_CHOSEN = {"cv": dict(family="position", friction=True, fcn="sig3"),
+               "fpe": dict(family="position", friction=False, fcn="sig3")}
 
 
 # --------------------------------------------------------------------------- driver
-def run(name: str, train: nlid.IOData, test: nlid.IOData, chosen: Candidate,
-        space: list[Candidate] | None, unit: str) -> dict:
-    how = "lowest mean 2-fold blocked CV hold-out RMSE in the training record"
+def fpe(c: Candidate, m: Any, d: nlid.IOData) -> float:
+    """Akaike's final prediction error of the scored simulation on the whole record ``d``.
+
+    ``V (1 + p/N) / (1 - p/N)`` with ``V`` the mean squared error of the benchmark's own
+    simulation (the same signal and unit for every candidate family: the EMPS velocity models
+    are judged on the position they integrate to) and ``p`` the model's parameter count.
+    """
+    V, p, N = c.score(m, d) ** 2, m.report.n_params, d.N
+    return float(V * (1 + p / N) / (1 - p / N)) if p < N else np.inf
+
+
+RULES = {"cv": "lowest mean 2-fold blocked CV hold-out RMSE in the training record",
+         "fpe": "lowest FPE of the simulation on the whole training record"}
+
+
+def run(name: str, train: nlid.IOData, test: nlid.IOData, chosen: dict[str, Candidate],
+        space: list[Candidate] | None, unit: str) -> list[dict]:
+    """Score the chosen candidate of each rule (after the search, when ``space`` is given)."""
     if space is not None:
-        print(f"\n{name}: candidate search (2-fold CV inside the training record; test unseen)")
-        best = None
+        print(f"\n{name}: candidate search (inside the training record; test unseen)")
+        best: dict[str, tuple[float, Candidate]] = {}
         for c in space:
             t0 = time.perf_counter()
             h = cross_validate(c, train)
+            try:
+                f = fpe(c, c.fit(train), train)
+            except (ValueError, FloatingPointError):
+                f = np.inf
             print(f"  {c.label:80s} hold-out {h[0]:7.3f} {h[1]:7.3f}  mean {np.mean(h):7.3f} "
-                  f"{unit}  {time.perf_counter() - t0:5.0f} s", flush=True)
-            if best is None or np.mean(h) < best[0]:
-                best = (float(np.mean(h)), c)
-        print(f"  best by CV: {best[1].label}")
-        chosen = best[1]
-    t0 = time.perf_counter()
-    h = cross_validate(chosen, train)
-    m = chosen.fit(train)
-    tr = chosen.score(m, train)
-    te = chosen.score(m, test)
-    row = dict(benchmark=name, model=chosen.label, how=how, train=tr, holdout=float(np.mean(h)),
-               holdout_folds=h, test=te, time=time.perf_counter() - t0, unit=unit,
-               published=PUBLISHED[name])
-    print(f"{name}: {chosen.label}\n  train {tr:.3f} {unit}, hold-out (CV) {np.mean(h):.3f} "
-          f"{unit} ({h[0]:.3f}, {h[1]:.3f}), test {te:.3f} {unit}, {row['time']:.0f} s", flush=True)
-    return row
+                  f"{unit}  FPE {f:.4g}  {time.perf_counter() - t0:5.0f} s", flush=True)
+            for rule, v in (("cv", float(np.mean(h))), ("fpe", f)):
+                if rule not in best or v < best[rule][0]:
+                    best[rule] = (v, c)
+        chosen = {rule: b[1] for rule, b in best.items()}
+        for rule, c in chosen.items():
+            print(f"  best by {rule}: {c.label}")
+    rows = []
+    for rule, c in chosen.items():
+        t0 = time.perf_counter()
+        h = cross_validate(c, train)
+        m = c.fit(train)
+        tr, te = c.score(m, train), c.score(m, test)
+        rows.append(dict(benchmark=name, model=c.label, how=RULES[rule], train=tr,
+                         holdout=float(np.mean(h)), holdout_folds=h, test=te,
+                         time=time.perf_counter() - t0, unit=unit, published=PUBLISHED[name]))
+        print(f"{name}, by {rule}: {c.label}\n  train {tr:.3f} {unit}, hold-out (CV) "
+              f"{np.mean(h):.3f} {unit} ({h[0]:.3f}, {h[1]:.3f}), FPE {fpe(c, m, train):.4g}, "
+              f"test {te:.3f} {unit}, {rows[-1]['time']:.0f} s", flush=True)
+    return rows
 
 
 def table(rows: list[dict]) -> str:
@@ -301,12 +335,14 @@ def main() -> None:
     rows = []
     if args.only in (None, "tanks"):
         train, test = nlid.datasets.cascaded_tanks(data / "cascaded_tanks")
-        rows.append(run("tanks", train, test, tanks_candidate(**TANKS_CHOSEN),
-                        tanks_search_space() if args.search else None, "V"))
+        chosen = {r: tanks_candidate(**kw) for r, kw in TANKS_CHOSEN.items()}
+        rows += run("tanks", train, test, chosen,
+                    tanks_search_space() if args.search else None, "V")
     if args.only in (None, "emps"):
         train, test = nlid.datasets.emps(data / "emps")
-        rows.append(run("emps", train, test, emps_position_candidate(**EMPS_CHOSEN),
-                        emps_search_space() if args.search else None, "mm"))
+        chosen = {r: emps_any_candidate(**kw) for r, kw in EMPS_CHOSEN.items()}
+        rows += run("emps", train, test, chosen,
+                    emps_search_space() if args.search else None, "mm")
     text = table(rows)
     print("\n" + text)
     if args.out is not None:

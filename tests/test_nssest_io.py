@@ -13,7 +13,7 @@ import pytest
 from scipy.signal import lfilter
 
 import nlid
-from nlid.nss._encoder_estimate import section_loss
+from nlid.nss._encoder_estimate import _make_epoch, section_loss
 from nlid.nss._encoder_model import init_core
 
 SMALL = dict(state_network=nlid.MLP([8]), output_network=nlid.MLP([8]),
@@ -72,6 +72,25 @@ def test_loss_gradient_matches_finite_differences() -> None:
         e = jnp.zeros_like(flat).at[i].set(1e-6)
         fd = (loss(unravel(flat + e)) - loss(unravel(flat - e))) / 2e-6
         np.testing.assert_allclose(float(gflat[i]), float(fd), rtol=1e-5, atol=1e-9)
+
+
+def test_weight_decay_is_decoupled_from_the_adam_step() -> None:
+    # AdamW: one update with decay lands lr * wd * w below the plain Adam update from the
+    # same weights and moments (the decay does not pass through Adam's scaling).
+    m = _fitted()
+    d = _linear_record(100)
+    params, static = eqx.partition(m.core, eqx.is_inexact_array)
+    Y, U = jnp.asarray(m._norm_y(d.y)), jnp.asarray(m._norm_u(d.u))
+    idx = jnp.array([[4, 30, 50, 80]])
+    lr, wd = 1e-2, 0.3
+    out = []
+    for decay in (0.0, wd):
+        opt, epoch = _make_epoch(static, ("constant", lr, 0, decay), 4, 10, 1.0)
+        p, _, _ = epoch(params, opt.init(params), Y, U, idx)
+        out.append(jax.flatten_util.ravel_pytree(p)[0])
+    w = jax.flatten_util.ravel_pytree(params)[0]
+    np.testing.assert_allclose(np.asarray(out[1] - out[0]), np.asarray(-lr * wd * w),
+                               rtol=1e-9, atol=1e-14)
 
 
 def test_section_loss_is_the_mean_squared_error_of_the_sections() -> None:
@@ -195,6 +214,8 @@ def test_bad_input_names_the_argument() -> None:
         nlid.nlssest_io(nlid.IOData(y, d.u, 1.0, missing="keep"), 2, key=0, **SMALL)
     with pytest.raises(TypeError, match="'encoder_lags'"):
         nlid.nlssest_io(d, 2, key=0, encoder_lags=(1, 2, 3), **SMALL)
+    with pytest.raises(ValueError, match="'weight_decay'.*-0.1"):
+        nlid.nlssest_io(d, 2, key=0, encoder_lags=4, horizon=10, weight_decay=-0.1, **SMALL)
     with pytest.raises(ValueError, match="'x0'"):
         _fitted().simulate(d.u)
 

@@ -16,10 +16,11 @@ import pytest
 import nlid
 
 ROOT = Path(__file__).resolve().parents[1]
-# Measured test RMSEs of the chosen models: 0.658 V and 8.835 mm. These are regression bounds
-# with a margin, NOT the targets (0.35 V, 4.0 mm), which these models do not reach.
-TANKS_TARGET = 0.70
-EMPS_TARGET = 9.5
+# Measured test RMSEs of the chosen models (rule: 2-fold CV on the training record): 0.368 V and
+# 9.498 mm; the EMPS model of the FPE rule 2.138 mm. Regression bounds with a margin: the
+# tanks figure misses the 0.35 V.
+TANKS_BOUND = 0.40
+EMPS_BOUND = {"cv": 10.0, "fpe": 2.5}
 
 
 def _bench():
@@ -35,15 +36,16 @@ def _bench():
 def test_cascaded_tanks_test_rmse(shared_data: Path) -> None:
     rb = _bench()
     train, test = nlid.datasets.cascaded_tanks(shared_data / "cascaded_tanks")
-    c = rb.tanks_candidate(**rb.TANKS_CHOSEN)
+    c = rb.tanks_candidate(**rb.TANKS_CHOSEN["cv"])
     m = c.fit(train)
-    assert c.score(m, test) < TANKS_TARGET
+    assert c.score(m, test) < TANKS_BOUND
 
 
 @pytest.mark.slow
-def test_emps_test_rmse(shared_data: Path) -> None:
+@pytest.mark.parametrize("rule", ["cv", "fpe"])
+def test_emps_test_rmse(shared_data: Path, rule: str) -> None:
     rb = _bench()
     train, test = nlid.datasets.emps(shared_data / "emps")
-    c = rb.emps_candidate(**rb.EMPS_CHOSEN)
+    c = rb.emps_any_candidate(**rb.EMPS_CHOSEN[rule])
     m = c.fit(train)
-    assert c.score(m, test) < EMPS_TARGET
+    assert c.score(m, test) < EMPS_BOUND[rule]

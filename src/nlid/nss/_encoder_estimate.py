@@ -98,6 +98,7 @@ def nlssest_io(
     epochs: int | None = None,
     learning_rate: float = 1e-3,
     schedule: Literal["cosine", "constant"] = "cosine",
+    weight_decay: float = 0.0,
     validation: IOData | None = None,
     validation_fraction: float = 0.2,
     patience: int | None = None,
@@ -135,6 +136,10 @@ def nlssest_io(
         learning_rate: Adam's initial step.
         schedule: ``"cosine"`` (decay to 1 % of ``learning_rate`` over all updates) or
             ``"constant"``.
+        weight_decay: decoupled weight decay (AdamW: every update also shrinks each weight
+            by ``weight_decay`` times the current step size); default 0, plain Adam. On short
+            records (a thousand samples) a network fitted without it can match the training
+            record far better than any other record.
         validation: a validation record; its free run from the encoded start after every
             epoch chooses the weights returned (and the start, with ``n_starts``).
         validation_fraction: without ``validation``, the fraction of every experiment's end
@@ -191,6 +196,9 @@ def nlssest_io(
     bsz = _count(batch_size, "batch_size", minimum=1)
     n_starts = check_n_starts(n_starts, key)
     lr = check_positive(learning_rate, "learning_rate")
+    wd = float(weight_decay)
+    if not np.isfinite(wd) or wd < 0:
+        raise ValueError(f"'weight_decay' must be a finite number >= 0; got {weight_decay!r}")
     if schedule not in ("cosine", "constant"):
         raise ValueError(f"'schedule' must be 'cosine' or 'constant'; got {schedule!r}")
     if method not in INTEGRATORS:
@@ -257,7 +265,7 @@ def nlssest_io(
         if not isinstance(n, MLP):
             raise TypeError(f"{arg!r} must be an nlid.MLP; got {type(n).__name__}")
     keys = [_as_key(key)] + start_keys(key, n_starts)
-    lr_spec = ("cosine", lr, n_updates) if schedule == "cosine" else ("constant", lr, 0)
+    lr_spec = (("cosine", lr, n_updates) if schedule == "cosine" else ("constant", lr, 0)) + (wd,)
 
     records: list[StartRecord] = []
     results: list[tuple[Any, list[float], list[float], str]] = []
@@ -314,7 +322,7 @@ def nlssest_io(
 
 def _train_one(core0: EncoderCore, Y: jax.Array, U: jax.Array, starts: np.ndarray,
                val: list[tuple[Any, ...]], key: jax.Array, epochs: int, bsz: int,
-               n_batches: int, T: int, lr_spec: tuple[str, float, int], dt: float,
+               n_batches: int, T: int, lr_spec: tuple[str, float, int, float], dt: float,
                patience: int | None, bar: Any) -> tuple[Any, list[float], list[float], str]:
     """One start: its best (or last) core, training and validation history, termination."""
     params, static = eqx.partition(core0, eqx.is_inexact_array)
@@ -401,12 +409,12 @@ def section_loss(params: Any, static: EncoderCore, Y: jax.Array, U: jax.Array,
 
 
 @functools.lru_cache(maxsize=16)
-def _make_epoch(static: EncoderCore, lr_spec: tuple[str, float, int], bsz: int, T: int,
+def _make_epoch(static: EncoderCore, lr_spec: tuple[str, float, int, float], bsz: int, T: int,
                 dt: float):
     """Adam and the compiled epoch (a scan of updates over the batches of section starts)."""
-    kind, lr, n_updates = lr_spec
+    kind, lr, n_updates, wd = lr_spec
     rate = optax.cosine_decay_schedule(lr, n_updates, alpha=0.01) if kind == "cosine" else lr
-    opt = optax.adam(rate)
+    opt = optax.adamw(rate, weight_decay=wd) if wd > 0 else optax.adam(rate)
     grad_fn = jax.value_and_grad(section_loss)
 
     @jax.jit
