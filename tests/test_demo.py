@@ -33,3 +33,41 @@ def test_greybox_ukf_spreads_its_sigma_points_over_the_state_prior():
 
     assert rms(**UKF_OPTIONS["greybox"]) < 2.5
     assert rms() > 10.0  # the default's failure, so that the check above is not vacuous
+
+
+def test_held_out_noise_factors_reproduce_the_tuned_noise():
+    # The demo learns one factor on Q and one on R for a model fitted on half the estimation
+    # data and scales the full model's own noise by them. Applied to the very form they were
+    # learned on, the factors must give back tune_noise's own Q, R and S (S: correlated noise).
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from nlid._demo import _ModelRun, _tuned_forms
+
+    rng = np.random.default_rng(3)
+    N = 400
+    u = rng.standard_normal(N)
+    x = np.zeros(2)
+    y = np.empty(N)
+    for k in range(N):
+        e = 0.3 * rng.standard_normal()
+        y[k] = x[0] + e
+        x = np.array([[0.8, 0.2], [-0.1, 0.7]]) @ x + np.array([0.5, 0.2]) * u[k] \
+            + np.array([0.4, 0.1]) * e
+    d = nlid.IOData(y, u, 1.0)
+    K = np.array([[0.2], [0.05]])  # a recipe of the K Λ Kᵀ kind, deliberately off in level
+    ss = nlid.StateSpaceForm(
+        f=lambda x, u: jnp.array([[0.8, 0.2], [-0.1, 0.7]]) @ x + jnp.array([0.5, 0.2]) * u[0],
+        h=lambda x, u: x[:1], nx=2, nu=1, Q=K @ K.T + 1e-4 * np.eye(2), R=np.eye(1) * 0.5,
+        S=K * 0.5, P0=np.eye(2))
+    run = _ModelRun("lin", "linear", None, "", 0.0, 0.0, 0.0, 0.0, d, ss, tune_on=(ss, d))
+    got = _tuned_forms(run, quick=False)
+    for kind in ("ekf", "ukf"):
+        want = nlid.tune_noise(ss, d, kind, "scalar", objective="prediction", correct_every=10)
+        for name in ("Q", "R", "S"):
+            np.testing.assert_allclose(getattr(got[kind], name), getattr(want, name),
+                                       rtol=1e-9, atol=1e-12)
+        assert not np.allclose(want.Q, ss.Q)  # the tuning moved the level
+    assert got["pf"] is got["ukf"]
+    assert _tuned_forms(dataclasses.replace(run), quick=True) == {}
