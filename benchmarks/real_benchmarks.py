@@ -34,9 +34,10 @@ for a short one (tanks: 1,024 samples, up to 87 parameters). Neither rule sees t
 
 Usage (from the project root)::
 
-    python benchmarks/real_benchmarks.py            # the chosen models: CV, refit, test (~3 min)
-    python benchmarks/real_benchmarks.py --search   # also the whole candidate search (CV only)
+    python benchmarks/real_benchmarks.py            # the chosen models of both rules (~6 min)
+    python benchmarks/real_benchmarks.py --search   # the whole candidate search first (~40 min)
     python benchmarks/real_benchmarks.py --only emps
+    python benchmarks/real_benchmarks.py --only tanks --spread 5   # λ x keys diagnostic
 """
 
 from __future__ import annotations
@@ -119,7 +120,8 @@ def cross_validate(c: Candidate, train: nlid.IOData) -> list[float]:
 
 
 # --------------------------------------------------------------------------- cascaded tanks
-def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0) -> Candidate:
+def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0,
+                    key: int = 0) -> Candidate:
     """NLARX of the tank-2 level; ``lam`` > 0 adds ``lam ‖θ‖²`` to the simulation loss.
 
     The record has 1,024 samples: a ten-unit sigmoid network fits the training record to
@@ -144,7 +146,7 @@ def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0
         # The level sensor reads 0 ... 10 V and saturates at 10 V (overflow): prior knowledge of
         # the sensor, not fitted.
         return nlid.nlarx(d, regs, makers[fcn](), focus="simulation", search="lm", max_iter=50,
-                          key=0, output_limits=(0.0, 10.0), progress=False,
+                          key=key, output_limits=(0.0, 10.0), progress=False,
                           n_starts=N_STARTS if fcn.startswith("sig") and lam == 0 else 1,
                           regularization=lam if lam > 0 else None)
 
@@ -321,12 +323,30 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def spread(train: nlid.IOData, test: nlid.IOData, n_keys: int) -> None:
+    """Diagnostic, not a selection: train and test RMSE of the penalised tanks network for
+    every λ of the grid and the keys 0 .. n_keys-1 (one start each)."""
+    print("\ntanks: penalised SigmoidNetwork(10) on lin(2,2) + sqrt(y), one start per key")
+    for lam in (0.0, *TANKS_LAMBDAS):
+        for key in range(n_keys):
+            c = tanks_candidate(2, 2, True, "sig10", lam, key)
+            try:
+                m = c.fit(train)
+                tr, te = c.score(m, train), c.score(m, test)
+            except (ValueError, FloatingPointError):
+                tr = te = np.inf
+            print(f"  λ = {lam:<6g} key {key}: train {tr:.3f} V, test {te:.3f} V", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=["tanks", "emps"], default=None)
     ap.add_argument("--search", action="store_true",
                     help="run the whole candidate search (CV in the training record) first")
     ap.add_argument("--out", type=Path, default=None, help="write the Markdown table here")
+    ap.add_argument("--spread", type=int, default=0, metavar="K",
+                    help="also print the tanks network's train/test RMSE for every λ and keys "
+                    "0..K-1 (a diagnostic of the start's effect, not used to choose)")
     args = ap.parse_args()
     data = data_dir()
     if not data.is_dir():
@@ -338,6 +358,8 @@ def main() -> None:
         chosen = {r: tanks_candidate(**kw) for r, kw in TANKS_CHOSEN.items()}
         rows += run("tanks", train, test, chosen,
                     tanks_search_space() if args.search else None, "V")
+        if args.spread:
+            spread(train, test, args.spread)
     if args.only in (None, "emps"):
         train, test = nlid.datasets.emps(data / "emps")
         chosen = {r: emps_any_candidate(**kw) for r, kw in EMPS_CHOSEN.items()}
