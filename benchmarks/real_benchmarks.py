@@ -121,16 +121,17 @@ def cross_validate(c: Candidate, train: nlid.IOData) -> list[float]:
 
 # --------------------------------------------------------------------------- cascaded tanks
 def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0,
-                    key: int = 0) -> Candidate:
+                    key: int = 0, n_starts: int | None = None) -> Candidate:
     """NLARX of the tank-2 level; ``lam`` > 0 adds ``lam ‖θ‖²`` to the simulation loss.
 
     The record has 1,024 samples: a ten-unit sigmoid network fits the training record to
     0.11-0.2 V and simulates the test record anywhere from 0.4 to 5.7 V depending on its start;
-    the penalty on the parameters (``nlarx(regularization=lam)``, weights of the normalised
-    regressors) is what makes the larger network generalise. A penalised candidate is one
-    search from nlarx's own start (the linear output-error model, the network grown from zero):
-    random starts reach training errors of 0.06-0.09 V and mean 2-fold hold-out errors of
-    3.5-5.2 V, so the best of several by training cost picks the most overfitted.
+    the penalty on the parameters (``nlarx(regularization=lam)``) is what makes the larger
+    network generalise. A penalised candidate is one search from nlarx's own start
+    (``init="auto"``: the one-step fit or the linear output-error model with the network at
+    zero, whichever simulates better): random starts reach training errors of 0.06-0.09 V and
+    mean 2-fold hold-out errors of 3.5-5.2 V, so the best of several by training cost picks
+    the most overfitted.
     """
     yn, un = "Tank 2 level", "Pump voltage"
     regs: list[Any] = [nlid.LinearRegressor([yn, un], [list(range(1, na + 1)),
@@ -141,13 +142,16 @@ def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0
                                          lambda y: jnp.sqrt(jnp.abs(y) + 0.1), name="sqrt"))
     makers = {"sig3": lambda: nlid.SigmoidNetwork(3), "sig5": lambda: nlid.SigmoidNetwork(5),
               "sig10": lambda: nlid.SigmoidNetwork(10), "wav3": lambda: nlid.WaveletNetwork(3)}
+    if n_starts is None:
+        n_starts = N_STARTS if fcn.startswith("sig") and lam == 0 else 1
+    starts = n_starts
 
     def fit(d: nlid.IOData) -> nlid.NonlinearARX:
         # The level sensor reads 0 ... 10 V and saturates at 10 V (overflow): prior knowledge of
         # the sensor, not fitted.
         return nlid.nlarx(d, regs, makers[fcn](), focus="simulation", search="lm", max_iter=50,
                           key=key, output_limits=(0.0, 10.0), progress=False,
-                          n_starts=N_STARTS if fcn.startswith("sig") and lam == 0 else 1,
+                          n_starts=starts,
                           regularization=lam if lam > 0 else None)
 
     def score(m: nlid.NonlinearARX, d: nlid.IOData) -> float:
@@ -155,9 +159,11 @@ def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0
 
     label = f"NLARX lin({na},{nb}){' + sqrt(y)' if use_sqrt else ''}, {fcn}"
     if lam > 0:
-        label += f", λ = {lam:g}, one start (from the linear OE model)"
+        label += f", λ = {lam:g}"
+    if starts > 1:
+        label += f" best of {starts} starts"
     elif fcn.startswith("sig"):
-        label += f" best of {N_STARTS} starts"
+        label += ", one start"
     return Candidate(label + ", sim. focus, limits 0-10 V", fit, score)
 
 
@@ -329,7 +335,7 @@ def spread(train: nlid.IOData, test: nlid.IOData, n_keys: int) -> None:
     print("\ntanks: penalised SigmoidNetwork(10) on lin(2,2) + sqrt(y), one start per key")
     for lam in (0.0, *TANKS_LAMBDAS):
         for key in range(n_keys):
-            c = tanks_candidate(2, 2, True, "sig10", lam, key)
+            c = tanks_candidate(2, 2, True, "sig10", lam, key, n_starts=1)
             try:
                 m = c.fit(train)
                 tr, te = c.score(m, train), c.score(m, test)

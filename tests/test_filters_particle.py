@@ -364,3 +364,32 @@ def test_regularization_bad_input(bad, match):
     with pytest.raises(ValueError, match="give one of them"):
         nlid.ParticleFilter.gaussian(lambda x, u: x, lambda x, u: x, [0.0], 1.0, 1.0, 1.0,
                                      regularization="auto", roughening=0.2)
+
+
+def test_particles_carried_to_non_finite_states_lose_their_weight():
+    # f is infinite beyond x = 1.5 (a model evaluated outside its domain): those particles have
+    # zero probability under the model, the others keep their relative weights.
+    ss = nlid.StateSpaceForm(f=lambda x, u: jnp.where(x > 1.5, jnp.inf, 0.5 * x),
+                             h=lambda x, u: x, nx=1, nu=0, Q=np.zeros((1, 1)),
+                             R=np.eye(1) * 0.1, x0=np.zeros(1), P0=np.eye(1))
+    pf = nlid.estimator(ss, "pf", n_particles=4000, key=0)
+    p0, w0 = pf.particles[:, 0].copy(), pf.weights.copy()
+    gone = p0 > 1.5
+    assert 100 < gone.sum() < 1000  # ~6.7 % of a unit normal
+    pf.predict()
+    w = pf.weights
+    np.testing.assert_array_equal(w[gone], 0.0)
+    np.testing.assert_allclose(w[~gone], w0[~gone] / w0[~gone].sum(), rtol=1e-12)
+    assert np.all(np.isfinite(pf.particles))
+    want = np.sum(w0[~gone] * 0.5 * p0[~gone]) / w0[~gone].sum()
+    np.testing.assert_allclose(pf.state, [want], rtol=1e-12)
+    # A record runs to the end; the lost particles are gone after the next resampling.
+    y = 0.3 * np.random.default_rng(1).standard_normal((40, 1))
+    res = nlid.run_filter(nlid.estimator(ss, "pf", n_particles=4000, key=0), (y, None),
+                          correct_every=5)
+    assert np.all(np.isfinite(res.states))
+    # With every particle lost the filter still stops with the divergence error.
+    dead = nlid.StateSpaceForm(f=lambda x, u: x + jnp.inf, h=lambda x, u: x, nx=1, nu=0,
+                               Q=np.zeros((1, 1)), R=np.eye(1), x0=np.zeros(1), P0=np.eye(1))
+    with pytest.raises(nlid.FilterDivergedError, match="sample 0"):
+        nlid.run_filter(nlid.estimator(dead, "pf", n_particles=50, key=0), (y, None))

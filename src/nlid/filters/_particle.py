@@ -242,10 +242,25 @@ class PFCore:
                 means, Sigma = self._propagate(sn, st, u, args, yc, g, Lq)
         if self.proposal != "linearized":
             means, Sigma = st.means, st.Sigma
-        x, P = self.estimate_moments(Xn, st.logw)
-        ok = jnp.all(jnp.isfinite(Xn))
+        # A particle that f carried to a non-finite state (a model evaluated far outside the
+        # region it was fitted on, e.g. cubic regressors) has zero probability under the model:
+        # its weight becomes zero and its state a finite placeholder, which the next
+        # resampling discards. The filter fails only when no particle with weight is left.
+        fin = jnp.all(jnp.isfinite(Xn), axis=1)
+        if self.proposal == "linearized":
+            fin = fin & jnp.all(jnp.isfinite(means), axis=1)
+        alive = fin & jnp.isfinite(st.logw)
+        ok = jnp.any(alive)
+        every = jnp.all(fin)
+        a = jnp.where(fin, st.logw, -jnp.inf)
+        logw = jnp.where(every, st.logw,
+                         a - jax.scipy.special.logsumexp(jnp.where(ok, a, 0.0)))
+        Xn = jnp.where(fin[:, None], Xn, 0.0)
+        if self.proposal == "linearized":
+            means = jnp.where(fin[:, None], means, 0.0)
+        x, P = self.estimate_moments(Xn, logw)
         status = jnp.where(ok, STATUS_OK, STATUS_NONFINITE).astype(jnp.int32)
-        st = PFState(Xn, st.logw, key, x, P, st.since, means, Sigma)
+        st = PFState(Xn, logw, key, x, P, st.since, means, Sigma)
         return st, jnp.zeros((self.nx, self.nx)), status
 
     def _propagate(self, sn: StateNoise, st: PFState, u: jax.Array, args: tuple,
