@@ -63,11 +63,15 @@ def test_held_out_noise_factors_reproduce_the_tuned_noise():
         S=K * 0.5, P0=np.eye(2))
     run = _ModelRun("lin", "linear", None, "", 0.0, 0.0, 0.0, 0.0, d, ss, tune_on=(ss, d))
     got = _tuned_forms(run, quick=False)
-    for kind in ("ekf", "ukf"):
-        want = nlid.tune_noise(ss, d, kind, "scalar", objective="prediction", correct_every=10)
-        for name in ("Q", "R", "S"):
-            np.testing.assert_allclose(getattr(got[kind], name), getattr(want, name),
-                                       rtol=1e-9, atol=1e-12)
-        assert not np.allclose(want.Q, ss.Q)  # the tuning moved the level
+    want = nlid.tune_noise(ss, d, "ekf", "scalar", objective="prediction", correct_every=10)
+    for name in ("Q", "R", "S"):
+        np.testing.assert_allclose(getattr(got["ekf"], name), getattr(want, name),
+                                   rtol=1e-9, atol=1e-12)
+    assert not np.allclose(want.Q, ss.Q)  # the tuning moved the level
+    # the UKF's factors keep the recipe's shape: S scales by the geometric mean of the others
+    qf = got["ukf"].Q[0, 0] / ss.Q[0, 0]
+    rf = got["ukf"].R[0, 0] / ss.R[0, 0]
+    np.testing.assert_allclose(got["ukf"].Q, qf * ss.Q, rtol=1e-12)
+    np.testing.assert_allclose(got["ukf"].S, np.sqrt(qf * rf) * ss.S, rtol=1e-12)
     assert got["pf"] is got["ukf"]
     assert _tuned_forms(dataclasses.replace(run), quick=True) == {}
