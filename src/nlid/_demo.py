@@ -172,7 +172,6 @@ def _hw(est: Any, val: Any, quick: bool, rep: _Report, progress: bool) -> _Model
 
     import nlid
 
-
     def fit(d: Any) -> Any:
         return nlid.nlhw(d, (7, 7, 1), nlid.PiecewiseLinear(10), nlid.PiecewiseLinear(10),
                          max_iter=5 if quick else 20, name="nlhw1", progress=progress)

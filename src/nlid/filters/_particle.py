@@ -242,8 +242,9 @@ class PFCore:
                 means, Sigma = self._propagate(sn, st, u, args, yc, g, Lq)
         if self.proposal != "linearized":
             means, Sigma = st.means, st.Sigma
-        # A particle that f carried to a non-finite state (a model evaluated far outside the
-        # region it was fitted on, e.g. cubic regressors) has zero probability under the model:
+        # A particle that f carried to a non-finite state (the square root of a negative level,
+        # a model evaluated far outside the data it was fitted on) has zero probability under
+        # the model:
         # its weight becomes zero and its state a finite placeholder, which the next
         # resampling discards. The filter fails only when no particle with weight is left.
         fin = jnp.all(jnp.isfinite(Xn), axis=1)
