@@ -235,7 +235,7 @@ def filter_scores(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, 
             kind = "pf"
         try:
             res = nlid.run_filter(nlid.estimator(ss, kind, **opts), d_te, correct_every=10)
-        except nlid.FilterDivergedError as exc:
+        except FloatingPointError as exc:  # FilterDivergedError, or every particle lost
             return f"diverged ({exc})"[:60]
         return float(res.fit_percent[out])
 

@@ -386,7 +386,7 @@ def _filters(run: _ModelRun, quick: bool, rep: _Report, key: int) -> None:
             f = nlid.estimator(form, kind, **opts)
             try:
                 r = nlid.run_filter(f, d, correct_every=10)
-            except nlid.FilterDivergedError as exc:
+            except FloatingPointError as exc:  # diverged, or every particle lost
                 # Reported, not hidden: the table shows "diverges" and the note says where.
                 run.notes.append(f"{kind.upper()} with the {which} noise: {exc}")
                 continue
