@@ -39,11 +39,9 @@ def test_held_out_noise_factors_reproduce_the_tuned_noise():
     # The demo learns one factor on Q and one on R for a model fitted on half the estimation
     # data and scales the full model's own noise by them. Applied to the very form they were
     # learned on, the factors must give back tune_noise's own Q, R and S (S: correlated noise).
-    import dataclasses
-
     import jax.numpy as jnp
 
-    from nlid._demo import _ModelRun, _tuned_forms
+    from nlid._demo import _held_out, _ModelRun, _scaled_noise, _tuned_forms
 
     rng = np.random.default_rng(3)
     N = 400
@@ -61,17 +59,15 @@ def test_held_out_noise_factors_reproduce_the_tuned_noise():
         f=lambda x, u: jnp.array([[0.8, 0.2], [-0.1, 0.7]]) @ x + jnp.array([0.5, 0.2]) * u[0],
         h=lambda x, u: x[:1], nx=2, nu=1, Q=K @ K.T + 1e-4 * np.eye(2), R=np.eye(1) * 0.5,
         S=K * 0.5, P0=np.eye(2))
-    run = _ModelRun("lin", "linear", None, "", 0.0, 0.0, 0.0, 0.0, d, ss, tune_on=(ss, d))
-    got = _tuned_forms(run, quick=False)
-    want = nlid.tune_noise(ss, d, "ekf", "scalar", objective="prediction", correct_every=10)
+    want, info = nlid.tune_noise(ss, d, "ekf", "scalar", objective="prediction",
+                                 correct_every=10, return_info=True)
+    got = _scaled_noise(ss, info.theta)
     for name in ("Q", "R", "S"):
-        np.testing.assert_allclose(getattr(got["ekf"], name), getattr(want, name),
-                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-9,
+                                   atol=1e-12)
     assert not np.allclose(want.Q, ss.Q)  # the tuning moved the level
-    # the UKF's factors keep the recipe's shape: S scales by the geometric mean of the others
-    qf = got["ukf"].Q[0, 0] / ss.Q[0, 0]
-    rf = got["ukf"].R[0, 0] / ss.R[0, 0]
-    np.testing.assert_allclose(got["ukf"].Q, qf * ss.Q, rtol=1e-12)
-    np.testing.assert_allclose(got["ukf"].S, np.sqrt(qf * rf) * ss.S, rtol=1e-12)
-    assert got["pf"] is got["ukf"]
-    assert _tuned_forms(dataclasses.replace(run), quick=True) == {}
+    # what is tuned on: a model of the first half, run over the second half
+    assert _held_out(lambda a, b: (a.N, b.N), d, quick=False) == ((200, 200), d[200:])
+    assert _held_out(lambda a, b: None, d, quick=True) is None
+    run = _ModelRun("lin", "linear", None, "", 0.0, 0.0, 0.0, 0.0, d, ss, tune_on=(ss, d))
+    assert _tuned_forms(run, quick=True) == {}

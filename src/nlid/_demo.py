@@ -344,8 +344,6 @@ def _tuned_forms(run: _ModelRun, quick: bool) -> dict[str, Any]:
     recipe's shape is kept, its level is the one the held-out errors call for. The particle
     filter takes the UKF's noise. The quick run keeps the forms' own noise.
     """
-    import dataclasses
-
     import nlid
 
     if run.tune_on is None or quick:
@@ -356,14 +354,22 @@ def _tuned_forms(run: _ModelRun, quick: bool) -> dict[str, Any]:
         opts = UKF_OPTIONS.get(run.key, {}) if kind == "ukf" else {}
         _, info = nlid.tune_noise(ss_half, d_half, kind, "scalar", objective="prediction",
                                   correct_every=10, return_info=True, **opts)
-        # "scalar": Q = e^{2a} Q0, R = e^{2b} R0, S = e^{a+b} S0
-        a, b = (float(v) for v in info.theta)
-        ss = run.ss
-        out[kind] = dataclasses.replace(
-            ss, Q=np.exp(2 * a) * ss.Q, R=np.exp(2 * b) * ss.R,
-            S=None if ss.S is None else np.exp(a + b) * ss.S)
+        out[kind] = _scaled_noise(run.ss, info.theta)
     out["pf"] = out["ukf"]
     return out
+
+
+def _scaled_noise(ss: Any, theta: Any) -> Any:
+    """``ss`` with its noise scaled by the log-factors of a ``"scalar"`` tuning.
+
+    ``tune_noise``'s ``"scalar"`` structure scales the Cholesky factors by ``e^a`` and ``e^b``:
+    ``Q = e^{2a} Q0``, ``R = e^{2b} R0``, ``S = e^{a+b} S0``.
+    """
+    import dataclasses
+
+    a, b = (float(v) for v in theta)
+    return dataclasses.replace(ss, Q=np.exp(2 * a) * ss.Q, R=np.exp(2 * b) * ss.R,
+                               S=None if ss.S is None else np.exp(a + b) * ss.S)
 
 
 def _filters(run: _ModelRun, quick: bool, rep: _Report, key: int) -> None:
