@@ -142,9 +142,8 @@ def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0
                                          lambda y: jnp.sqrt(jnp.abs(y) + 0.1), name="sqrt"))
     makers = {"sig3": lambda: nlid.SigmoidNetwork(3), "sig5": lambda: nlid.SigmoidNetwork(5),
               "sig10": lambda: nlid.SigmoidNetwork(10), "wav3": lambda: nlid.WaveletNetwork(3)}
-    if n_starts is None:
-        n_starts = N_STARTS if fcn.startswith("sig") and lam == 0 else 1
-    starts = n_starts
+    starts = n_starts if n_starts is not None else (
+        N_STARTS if fcn.startswith("sig") and lam == 0 else 1)
 
     def fit(d: nlid.IOData) -> nlid.NonlinearARX:
         # The level sensor reads 0 ... 10 V and saturates at 10 V (overflow): prior knowledge of
