@@ -18,7 +18,7 @@ from its first 50 / 20 samples, RMSE after them); the candidate with the lowest 
 is re-estimated on the whole training record, and only that model is simulated on the test record.
 A second rule, reported beside it, is Akaike's final prediction error (FPE) of the same scored
 simulation on the whole training record, ``V (1 + p/N) / (1 - p/N)``: the textbook criterion
-for a long record and a few parameters (EMPS: 24,841 samples, at most 22 parameters), doubtful
+for a long record and a few parameters (EMPS: 24,841 samples, at most 23 parameters), doubtful
 for a short one (tanks: 1,024 samples, up to 87 parameters). Neither rule sees the test record.
 
 * Cascaded tanks: NLARX on lagged level and pump voltage (optionally sqrt of the level, the
@@ -125,7 +125,7 @@ def tanks_candidate(na: int, nb: int, use_sqrt: bool, fcn: str, lam: float = 0.0
     """NLARX of the tank-2 level; ``lam`` > 0 adds ``lam ‖θ‖²`` to the simulation loss.
 
     The record has 1,024 samples: a ten-unit sigmoid network fits the training record to
-    0.11-0.2 V and simulates the test record anywhere from 0.4 to 5.7 V depending on its start;
+    0.13-0.17 V and simulates the test record anywhere from 0.36 to 5.7 V depending on its start;
     the penalty on the parameters (``nlarx(regularization=lam)``) is what makes the larger
     network generalise. A penalised candidate is one search from nlarx's own start
     (``init="auto"``: the one-step fit or the linear output-error model with the network at
@@ -266,14 +266,14 @@ EMPS_CHOSEN = {"cv": dict(family="position", friction=True, fcn="sig3"),
 
 
 # --------------------------------------------------------------------------- driver
-def fpe(c: Candidate, m: Any, d: nlid.IOData) -> float:
-    """Akaike's final prediction error of the scored simulation on the whole record ``d``.
+def fpe(rmse: float, n_params: int, N: int) -> float:
+    """Akaike's final prediction error of the scored simulation on a whole record.
 
-    ``V (1 + p/N) / (1 - p/N)`` with ``V`` the mean squared error of the benchmark's own
+    ``V (1 + p/N) / (1 - p/N)`` with ``V = rmse²`` the mean squared error of the benchmark's own
     simulation (the same signal and unit for every candidate family: the EMPS velocity models
     are judged on the position they integrate to) and ``p`` the model's parameter count.
     """
-    V, p, N = c.score(m, d) ** 2, m.report.n_params, d.N
+    V, p = rmse ** 2, n_params
     return float(V * (1 + p / N) / (1 - p / N)) if p < N else np.inf
 
 
@@ -281,21 +281,31 @@ RULES = {"cv": "lowest mean 2-fold blocked CV hold-out RMSE in the training reco
          "fpe": "lowest FPE of the simulation on the whole training record"}
 
 
+def evaluate(c: Candidate, train: nlid.IOData) -> tuple[list[float], Any, float, float]:
+    """CV hold-out RMSEs, the model fitted on the whole record, its RMSE there and its FPE."""
+    h = cross_validate(c, train)
+    try:
+        m = c.fit(train)
+        tr = c.score(m, train)
+    except (ValueError, FloatingPointError):
+        return h, None, np.inf, np.inf
+    return h, m, tr, fpe(tr, m.report.n_params, train.N)
+
+
 def run(name: str, train: nlid.IOData, test: nlid.IOData, chosen: dict[str, Candidate],
         space: list[Candidate] | None, unit: str) -> list[dict]:
     """Score the chosen candidate of each rule (after the search, when ``space`` is given)."""
+    done: dict[str, tuple[tuple[list[float], Any, float, float], float]] = {}
     if space is not None:
         print(f"\n{name}: candidate search (inside the training record; test unseen)")
         best: dict[str, tuple[float, Candidate]] = {}
         for c in space:
             t0 = time.perf_counter()
-            h = cross_validate(c, train)
-            try:
-                f = fpe(c, c.fit(train), train)
-            except (ValueError, FloatingPointError):
-                f = np.inf
+            ev = evaluate(c, train)
+            h, f = ev[0], ev[3]
+            done[c.label] = (ev, time.perf_counter() - t0)
             print(f"  {c.label:80s} hold-out {h[0]:7.3f} {h[1]:7.3f}  mean {np.mean(h):7.3f} "
-                  f"{unit}  FPE {f:.4g}  {time.perf_counter() - t0:5.0f} s", flush=True)
+                  f"{unit}  FPE {f:.4g}  {done[c.label][1]:5.0f} s", flush=True)
             for rule, v in (("cv", float(np.mean(h))), ("fpe", f)):
                 if rule not in best or v < best[rule][0]:
                     best[rule] = (v, c)
@@ -304,16 +314,19 @@ def run(name: str, train: nlid.IOData, test: nlid.IOData, chosen: dict[str, Cand
             print(f"  best by {rule}: {c.label}")
     rows = []
     for rule, c in chosen.items():
-        t0 = time.perf_counter()
-        h = cross_validate(c, train)
-        m = c.fit(train)
-        tr, te = c.score(m, train), c.score(m, test)
+        if c.label not in done:  # the search already evaluated the candidates it chose
+            t0 = time.perf_counter()
+            done[c.label] = (evaluate(c, train), time.perf_counter() - t0)
+        (h, m, tr, f), elapsed = done[c.label]
+        if m is None:
+            raise RuntimeError(f"{name}: the chosen candidate {c.label!r} failed to fit")
+        te = c.score(m, test)
         rows.append(dict(benchmark=name, model=c.label, how=RULES[rule], train=tr,
                          holdout=float(np.mean(h)), holdout_folds=h, test=te,
-                         time=time.perf_counter() - t0, unit=unit, published=PUBLISHED[name]))
+                         time=elapsed, unit=unit, published=PUBLISHED[name]))
         print(f"{name}, by {rule}: {c.label}\n  train {tr:.3f} {unit}, hold-out (CV) "
-              f"{np.mean(h):.3f} {unit} ({h[0]:.3f}, {h[1]:.3f}), FPE {fpe(c, m, train):.4g}, "
-              f"test {te:.3f} {unit}, {rows[-1]['time']:.0f} s", flush=True)
+              f"{np.mean(h):.3f} {unit} ({h[0]:.3f}, {h[1]:.3f}), FPE {f:.4g}, "
+              f"test {te:.3f} {unit}, {elapsed:.0f} s", flush=True)
     return rows
 
 
