@@ -54,3 +54,40 @@ def test_robot_arm_default_call_accuracy(robot_arm_real: nlid.IOData):
                     progress=False)
     assert float(nlid.compare(est[:n], m2).fits["model1"][0, 0]) >= 80.2
     assert np.all(np.isfinite(m2.simulate(est[n:]).y))
+
+
+def test_stable_own_lags_moves_the_roots_and_keeps_the_lags():
+    """Closed form: the damped y-lag coefficients a_k ρ^k have their largest root at 0.98, the
+    missing lags stay zero, the input terms are unchanged, and a stable fit is returned as is."""
+    from nlid.narx._estimate import _stable_own_lags
+
+    _, data = _self_limiting_system(300)
+    m = nlid.nlarx(data, [nlid.LinearRegressor(["y", "u"], [1, 3])], nlid.LinearFcn(),
+                   max_iter=0, progress=False)
+    assert m.regressor_names == ["y(t-1)", "y(t-3)", "u(t-1)", "u(t-3)"]
+    nz = m.normalization
+    # a physical y-recursion y(t) = 1.5 y(t-1) - 0.56 y(t-3) (roots of modulus 1.03)
+    L = np.array([1.5, -0.56, 0.3, -0.1]) * np.r_[nz["regressor_scale"][:2], 1, 1]
+    L[:2] /= nz["output_scale"][0]
+    assert np.max(np.abs(np.roots([1.0, -1.5, 0.0, 0.56]))) > 1.0
+    damped = _stable_own_lags(m, L, 0)
+    rho = damped[0] / L[0]
+    np.testing.assert_allclose(damped[1], L[1] * rho ** 3, rtol=1e-12)
+    np.testing.assert_array_equal(damped[2:], L[2:])
+    a = [1.0, -1.5 * rho, 0.0, 0.56 * rho ** 3]
+    np.testing.assert_allclose(np.max(np.abs(np.roots(a))), 0.98, rtol=1e-10)
+    stable = L.copy()
+    stable[:2] *= 0.5
+    np.testing.assert_array_equal(_stable_own_lags(m, stable, 0), stable)
+
+
+def test_linear_output_error_on_the_real_robot_arm(robot_arm_real: nlid.IOData):
+    """A linear model in simulation focus (OE(8,8,1) as a nonlinear ARX) on the real record: the
+    one-step start is unstable in free run there; from it the search stayed on a diverging
+    simulation (and the state prior failed on its overflowing states)."""
+    names = ["Angular Velocity", "Torque"]
+    m = nlid.nlarx(robot_arm_real, [nlid.LinearRegressor(names, range(1, 9))], nlid.LinearFcn(),
+                   focus="simulation", progress=False)
+    assert m.estimation_start == "one-step least squares, damped to a stable free run"
+    assert float(nlid.compare(robot_arm_real, m).fits["model1"][0, 0]) >= 90.0
+    assert m.state_prior is not None

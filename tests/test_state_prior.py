@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -72,3 +74,26 @@ def test_filter_from_the_prior_recovers_a_start_far_from_rest(model):
     with_eye = nlid.run_filter(nlid.estimator(ss, "ekf", x0=np.zeros(2), P0=np.eye(2)), val,
                                correct_every=10)
     assert with_prior.fit_percent[0] > with_eye.fit_percent[0] + 5
+
+
+def _arx_with_pole(pole: float):
+    """A first-order linear ARX model of ``_record()`` whose y(t-1) coefficient is ``pole``."""
+    d = _record()
+    m = nlid.nlarx(d, [nlid.LinearRegressor(["y1", "u1"], [1])], nlid.LinearFcn(),
+                   progress=False)
+    nz = m.normalization
+    L = np.array(m.parameters[0]["L"], dtype=float)
+    L[0] = pole * nz["regressor_scale"][0] / nz["output_scale"][0]
+    m.parameters = [dict(m.parameters[0], L=L)]
+    m._kernels = {}
+    return m, d
+
+
+def test_a_free_run_beyond_the_float_range_records_no_prior():
+    """States that stay finite but whose squares overflow have no spread to record: no prior
+    (and no linear-algebra error from the covariance)."""
+    m, d = _arx_with_pole(1.3)  # 1.3**1500 ~ 1e170: finite, its square is not
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no overflow in the covariance either
+        m.record_state_prior(d)
+    assert m.state_prior is None

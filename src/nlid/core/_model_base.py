@@ -290,8 +290,13 @@ class IdentifiedModel(abc.ABC):
         X = X[np.all(np.isfinite(X), axis=1)]
         if X.shape[0] < 2 or X.shape[1] == 0:
             return
-        mean = X.mean(axis=0)
-        C = np.atleast_2d(np.cov(X, rowvar=False))
+        with np.errstate(over="ignore", invalid="ignore"):
+            mean = X.mean(axis=0)
+            C = np.atleast_2d(np.cov(X, rowvar=False))
+        if not (np.all(np.isfinite(C)) and np.all(np.isfinite(mean))):
+            # states finite but beyond the float range once squared (a free run that grows
+            # without bound): there is no spread of "typical operation" to record
+            return
         w, V = np.linalg.eigh(0.5 * (C + C.T))
         top = float(max(w.max(), 0.0))
         if not top > 0:

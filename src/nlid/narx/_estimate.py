@@ -285,6 +285,17 @@ def _fit_one(data: IOData, regressors: Any, output_fcn: Any, start: int, key: An
                 and not isinstance(model.output_fcn, LinearFcn):
             _linear_start(model, ys, us, init, search=search, max_iter=int(max_iter),
                           progress=progress)
+        elif (focus == "simulation" and init != "prediction" and max_iter > 0 and start == 0
+              and isinstance(model.output_fcn, LinearFcn)):
+            # the whole model is linear: the search is an output-error fit, from a one-step
+            # fit whose free run is stable
+            damped = [_stable_own_lags(model, np.asarray(p["L"]), j)
+                      for j, p in enumerate(model.parameters)]
+            if any(not np.array_equal(Lj, p["L"]) for Lj, p in zip(damped, model.parameters,
+                                                                   strict=True)):
+                model.parameters = [dict(p, L=Lj) for Lj, p in zip(damped, model.parameters,
+                                                                    strict=True)]
+                model.estimation_start = "one-step least squares, damped to a stable free run"
     theta0 = model.get_theta()
     iterations, n_fev, history = 0, 0, []
     termination = "Non-iterative estimation (least squares for the linear parameters)."
@@ -348,6 +359,7 @@ def _linear_start(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray
             L[plain] = np.asarray(ps["L"])
             # The centre of every column is 0 (normalised data), so d carries over.
             p = {"L": jnp.asarray(L), "d": jnp.asarray(ps["d"])}
+        p = {"L": jnp.asarray(_stable_own_lags(lin, np.asarray(p["L"]), j)), "d": p["d"]}
         lin.parameters.append(jax.tree_util.tree_map(np.asarray, p))
         lin.constants.append(jax.tree_util.tree_map(np.asarray, c))
     resid_lin, th_lin = _residual_functions(lin, ys, us, "simulation")
@@ -391,6 +403,53 @@ def _linear_start(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray
             return
     model.parameters = candidate
     model.estimation_start = "linear model (simulation focus)"
+
+
+def _stable_own_lags(model: NonlinearARX, L: np.ndarray, j: int) -> np.ndarray:
+    """``L`` with output ``j``'s own-lag coefficients damped so that their recursion is stable.
+
+    A one-step least-squares fit on a measured record, above all one taken in closed loop,
+    often has an autoregressive part ``A(q) = 1 - Σ a_k q^-k`` (over the plain lags of output
+    ``j``) with a root outside the unit circle: its free run grows without bound, and a search
+    on the simulation error started there finds no usable gradient. Multiplying each ``a_k`` by
+    ``ρ^k`` moves every root of ``A`` by the factor ρ, towards the origin, and keeps the lag
+    structure (sparse lags stay sparse); ρ takes the largest root to 0.98. Stable fits are
+    returned unchanged. Other outputs' lags and the input terms are left as they are.
+
+    Args:
+        model: the model whose normalisation and regressor layout ``L`` refers to.
+        L: (n_regressors,) coefficients on the normalised regressors of output ``j``.
+        j: the output.
+
+    Returns:
+        The (possibly) damped copy of ``L``.
+    """
+    L = np.array(L, dtype=float)
+    name = model.output_names[j]
+    nz = model.normalization
+    cols, lags, col = [], [], 0
+    for spec in model.regressor_set.specs:
+        for _, atoms in spec.terms():
+            if (isinstance(spec, LinearRegressor) and not spec.absolute and len(atoms) == 1
+                    and atoms[0][0] == name):
+                cols.append(col)
+                lags.append(int(atoms[0][1]))
+            col += 1
+    if not cols:
+        return L
+    a = np.zeros(max(lags) + 1)
+    a[0] = 1.0
+    for c, k in zip(cols, lags, strict=True):
+        # physical coefficient of y_j(t-k) in y_j(t): the regressors and the output are
+        # normalised by their own centres and scales
+        a[k] -= nz["output_scale"][j] * L[c] / nz["regressor_scale"][c]
+    radius = float(np.max(np.abs(np.roots(a)))) if a.size > 1 else 0.0
+    if not np.isfinite(radius) or radius < 1.0:
+        return L
+    rho = 0.98 / radius
+    for c, k in zip(cols, lags, strict=True):
+        L[c] *= rho ** k
+    return L
 
 
 def _measured_regressors(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray]
