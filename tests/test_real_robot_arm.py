@@ -34,11 +34,13 @@ BOUNDS = {
     "narx": (BENCH.MATLAB["narx"] + 2, BENCH.MATLAB["narx"]),          # measured 87.6 %
     "nss": (BENCH.MATLAB["nss"] + 2, BENCH.MATLAB["nss"]),             # measured 73.2 %
     # Not yet MATLAB + 2 (91.91 %): measured 90.85 %; every start and search tried converges
-    # to 90.0-90.9 % on this record (velocity-dependent friction inside the loop).
+    # to 90.0-90.9 % on this record (velocity-dependent friction inside the loop), and even
+    # (10, 10, 1) or 30 break points per end stop at 91.2 %.
     "hw": (90.6, BENCH.MATLAB["hw"]),
     # Not yet MATLAB + 2 (87.52 %): measured 86.50 % with the published values held fixed as
     # the example holds them (40 iterations and six starts end there too); freeing J or the
-    # friction terms reaches 87.3-89.1 %.
+    # friction terms reaches 87.3-89.1 %; of 14 wide random starts one ends at 88.6 %, with
+    # the arm's spring at zero (a two-mass model), the others at 85.1-86.6 %.
     "greybox": (86.2, BENCH.MATLAB["greybox"]),
     # MATLAB + 2 would be 92.87 %: measured 92.37 %.
     "predictor": (92.0, BENCH.MATLAB["predictor"]),
