@@ -13,7 +13,10 @@ example's, with nlid's defaults for everything the example leaves at the toolbox
   last for validation), 1,500 epochs at learning rate 0.02; its figure is the fit of state 1;
 * grey box: ``nlid.models.robot_arm(est)`` estimated by ``nlgreyest(search="lm", max_iter=20)``,
   its simulation fit, and the one-step fit of its predictor form (regularised towards the
-  output-error model with λ = 0.1).
+  output-error model with λ = 0.1);
+* the linear bar the nonlinear models are measured against (family ``linear``, no MATLAB
+  figure): ``oe(est, (8, 8, 1))`` and the same structure as a linear nonlinear ARX on the
+  simulation error.
 
 "Fit" is ``nlid.compare(est, model)``, which starts each simulation from the estimated initial
 state as MATLAB's ``compare`` does. MATLAB's figures are those the MathWorks example prints for
@@ -33,7 +36,7 @@ form's own noise and with the noise that ``nlid.tune_noise`` learns on the train
 
 Usage::
 
-    python benchmarks/real_robot_arm.py [--families narx,hw,nss,greybox] [--no-split]
+    python benchmarks/real_robot_arm.py [--families narx,hw,nss,greybox,linear] [--no-split]
     python benchmarks/real_robot_arm.py --filters [--families ...]
 
 The data are read from ``../shared/data/robot_arm_mathworks/`` (relative to the repository) or the
@@ -58,7 +61,9 @@ MATLAB = {"narx": 78.18, "hw": 89.91, "nss": 65.19, "greybox": 85.52, "predictor
 FILTER_COLUMNS = ("ekf", "ukf", "pf", "pf_lin")
 LABEL = {"narx": "nonlinear ARX", "hw": "Hammerstein-Wiener [7 7 1]",
          "nss": "neural state space (state 1)", "greybox": "grey box, output error",
-         "predictor": "grey box, predictor form (1 step)"}
+         "predictor": "grey box, predictor form (1 step)",
+         "oe": "linear reference: oe (8, 8, 1)",
+         "linarx": "linear reference: nlarx, lags 1:8, LinearFcn, simulation focus"}
 
 
 def shared_data() -> Path | None:
@@ -83,6 +88,16 @@ def fit_narx(est: nlid.IOData) -> Any:
             nlid.PolynomialRegressor(names, range(1, 8, 2), order=3)]
     return nlid.nlarx(est, regs, nlid.WaveletNetwork(3), focus="simulation", search="gna",
                       progress=False, name="nlarx1")
+
+
+def fit_linear(est: nlid.IOData) -> tuple[Any, Any]:
+    """The linear bar: OE(8,8,1), and the same model as a linear nonlinear ARX (lags 1..8 of
+    both channels) estimated on the simulation error."""
+    names = ["Angular Velocity", "Torque"]
+    oe = nlid.oe(est, (8, 8, 1), name="oe")
+    arx = nlid.nlarx(est, [nlid.LinearRegressor(names, range(1, 9))], nlid.LinearFcn(),
+                     focus="simulation", progress=False, name="linarx")
+    return oe, arx
 
 
 def fit_hw(est: nlid.IOData) -> Any:
@@ -145,6 +160,10 @@ def scores(family: str, est: nlid.IOData, val: nlid.IOData | None) -> list[dict[
             return float(nlid.compare(xy, m).fits["nss"][0, 0])
 
         rows = [("nss", m, nss_fit)]
+    elif family == "linear":
+        oe, arx = fit_linear(est)
+        rows = [("oe", oe, lambda d: nlid.compare(d, oe).fits["oe"][0, 0]),
+                ("linarx", arx, lambda d: nlid.compare(d, arx).fits["linarx"][0, 0])]
     elif family == "greybox":
         nlgr, pm = fit_greybox(est)
         rows = [("greybox", nlgr,
@@ -281,14 +300,16 @@ def print_table(table: list[dict[str, Any]]) -> None:
     print("|---|---|---|---|---|---|---|")
     for r in table:
         k = r["key"]
-        print(f"| {LABEL[k]} | {MATLAB[k]:.2f} % | {r['fit']:.2f} % | "
-              f"{r['fit'] - MATLAB[k]:+.2f} | {num(r['train_half'])} / "
+        matlab, diff = ((f"{MATLAB[k]:.2f} %", f"{r['fit'] - MATLAB[k]:+.2f}") if k in MATLAB
+                        else ("", ""))
+        print(f"| {LABEL[k]} | {matlab} | {r['fit']:.2f} % | "
+              f"{diff} | {num(r['train_half'])} / "
               f"{num(r['holdout_half'])} | {r['time']:.1f} s | {r['budget']} |")
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--families", default="narx,hw,nss,greybox")
+    ap.add_argument("--families", default="narx,hw,nss,greybox,linear")
     ap.add_argument("--no-split", action="store_true", help="skip the half-split figures")
     ap.add_argument("--filters", action="store_true",
                     help="the filters' 10-step fits instead of the models' fits")
