@@ -91,3 +91,35 @@ def test_linear_output_error_on_the_real_robot_arm(robot_arm_real: nlid.IOData):
     assert m.estimation_start == "one-step least squares, damped to a stable free run"
     assert float(nlid.compare(robot_arm_real, m).fits["model1"][0, 0]) >= 90.0
     assert m.state_prior is not None
+
+
+def test_damped_start_only_when_it_simulates_better():
+    """An integrator's one-step root just outside the unit circle is the better start over the
+    record and is kept; a start whose free run overflows is replaced by its damped copy."""
+    from nlid.narx._estimate import _residual_functions, _stabler_start
+
+    rng = np.random.default_rng(2)
+    u = np.repeat(rng.standard_normal(30), 10)
+    y = np.cumsum(0.1 * u) + 0.01 * rng.standard_normal(300)  # a position: pole at 1
+    data = nlid.IOData(y, u, Ts=1.0, output_names="y", input_names="u")
+    m = nlid.nlarx(data, [nlid.LinearRegressor(["y", "u"], [1])], nlid.LinearFcn(),
+                   max_iter=0, progress=False)
+    ys, us = m._records(data)
+    resid, _ = _residual_functions(m, ys, us, "simulation")
+    nz = m.normalization
+
+    def theta_with_pole(pole: float) -> np.ndarray:
+        th = m.get_theta().copy()
+        th[0] = pole * nz["regressor_scale"][0] / nz["output_scale"][0]  # L of y(t-1)
+        return th
+
+    near = theta_with_pole(1.001)
+    np.testing.assert_array_equal(_stabler_start(m, resid, near), near)
+    far = theta_with_pole(20.0)  # 20**300 overflows
+    chosen = _stabler_start(m, resid, far)
+    assert not np.array_equal(chosen, far)
+    np.testing.assert_allclose(chosen[0] * nz["output_scale"][0] / nz["regressor_scale"][0], 0.98,
+                               rtol=1e-12)
+    np.testing.assert_array_equal(m.get_theta(), nlid.nlarx(
+        data, [nlid.LinearRegressor(["y", "u"], [1])], nlid.LinearFcn(), max_iter=0,
+        progress=False).get_theta())  # the model's own parameters are left as they were

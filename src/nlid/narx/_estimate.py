@@ -285,17 +285,8 @@ def _fit_one(data: IOData, regressors: Any, output_fcn: Any, start: int, key: An
                 and not isinstance(model.output_fcn, LinearFcn):
             _linear_start(model, ys, us, init, search=search, max_iter=int(max_iter),
                           progress=progress)
-        elif (focus == "simulation" and init != "prediction" and max_iter > 0 and start == 0
-              and isinstance(model.output_fcn, LinearFcn)):
-            # the whole model is linear: the search is an output-error fit, from a one-step
-            # fit whose free run is stable
-            damped = [_stable_own_lags(model, np.asarray(p["L"]), j)
-                      for j, p in enumerate(model.parameters)]
-            if any(not np.array_equal(Lj, p["L"]) for Lj, p in zip(damped, model.parameters,
-                                                                   strict=True)):
-                model.parameters = [dict(p, L=Lj) for Lj, p in zip(damped, model.parameters,
-                                                                    strict=True)]
-                model.estimation_start = "one-step least squares, damped to a stable free run"
+    damp = (fresh and focus == "simulation" and init != "prediction" and max_iter > 0
+            and start == 0 and isinstance(model.output_fcn, LinearFcn))
     theta0 = model.get_theta()
     iterations, n_fev, history = 0, 0, []
     termination = "Non-iterative estimation (least squares for the linear parameters)."
@@ -304,6 +295,15 @@ def _fit_one(data: IOData, regressors: Any, output_fcn: Any, start: int, key: An
     cost = None
     if needs_search:
         resid, _ = _residual_functions(model, ys, us, focus)
+        if damp:
+            # the whole model is linear: the search is an output-error fit, from the one-step
+            # fit or, if that one's free run is unstable, its damped copy when that simulates
+            # better
+            damped = _stabler_start(model, resid, theta0)
+            if not np.array_equal(damped, theta0):
+                theta0 = damped
+                model.set_theta(theta0)
+                model.estimation_start = "one-step least squares, damped to a stable free run"
         reg = _parse_regularization(regularization, theta0)
         res = least_squares(resid, theta0, method=search, max_iter=int(max_iter),
                             regularization=reg, progress=progress,
@@ -359,11 +359,10 @@ def _linear_start(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray
             L[plain] = np.asarray(ps["L"])
             # The centre of every column is 0 (normalised data), so d carries over.
             p = {"L": jnp.asarray(L), "d": jnp.asarray(ps["d"])}
-        p = {"L": jnp.asarray(_stable_own_lags(lin, np.asarray(p["L"]), j)), "d": p["d"]}
         lin.parameters.append(jax.tree_util.tree_map(np.asarray, p))
         lin.constants.append(jax.tree_util.tree_map(np.asarray, c))
     resid_lin, th_lin = _residual_functions(lin, ys, us, "simulation")
-    th_lin = np.asarray(th_lin)
+    th_lin = _stabler_start(lin, resid_lin, np.asarray(th_lin))
     # Levenberg-Marquardt for this internal start whatever the user's search: with strongly
     # collinear lagged (and cubed) regressors the simulation Hessian has a few eigenvalues five
     # orders above the rest, and the subspace Gauss-Newton ("gna") keeps only those directions,
@@ -403,6 +402,40 @@ def _linear_start(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray
             return
     model.parameters = candidate
     model.estimation_start = "linear model (simulation focus)"
+
+
+def _stabler_start(model: NonlinearARX, resid: Callable[[jax.Array], jax.Array],
+                   theta: np.ndarray) -> np.ndarray:
+    """``theta`` or its copy with every output's own lags damped (:func:`_stable_own_lags`),
+    whichever has the lower simulation error; ``theta`` when it is stable or the damped copy is
+    no better.
+
+    The damped copy is only a candidate: an integrating output (a position of a velocity) has a
+    root at 1 that the one-step fit may put just outside the unit circle, and its free run over
+    the record is still the better start.
+
+    Args:
+        model: the linear model ``theta`` belongs to (its parameters are left as they were).
+        resid: the simulation-error residual function of ``model``'s flat parameters.
+        theta: the one-step fit's flat parameters.
+
+    Returns:
+        The flat parameters of the start.
+    """
+    saved = model.parameters
+    model.set_theta(theta)
+    model.parameters = [dict(p, L=_stable_own_lags(model, np.asarray(p["L"]), j))
+                        for j, p in enumerate(model.parameters)]
+    damped = model.get_theta()
+    model.parameters = saved
+    if np.array_equal(damped, theta):
+        return theta
+    cost = jax.jit(lambda th: jnp.mean(resid(th) ** 2))  # one compilation for both
+    with np.errstate(over="ignore", invalid="ignore"):
+        c_one, c_damped = float(cost(jnp.asarray(theta))), float(cost(jnp.asarray(damped)))
+    if np.isfinite(c_damped) and (not np.isfinite(c_one) or c_damped < c_one):
+        return damped
+    return theta
 
 
 def _stable_own_lags(model: NonlinearARX, L: np.ndarray, j: int) -> np.ndarray:
