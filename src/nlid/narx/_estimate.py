@@ -152,7 +152,10 @@ def nlarx(
             the search grows the nonlinearity from a linear output-error model; ``"auto"``
             (default), whichever of the two has the lower simulation error on the estimation
             data. With ``"linear"`` and ``regularization=(lam, "model")`` the search is pulled
-            towards that linear model.
+            towards that linear model. A one-step fit whose own-lag recursion is unstable (it
+            often is on closed-loop records) is paired with a damped copy (the roots moved
+            inside the unit circle, to 0.98), and the copy that simulates the data better is
+            used, here and as the start of a linear output function's search.
         output_limits: saturation ``(lower, upper)`` of the model output (see
             :class:`NonlinearARX`); ``None`` (default) for none.
         key: seed or PRNG key for randomised initialisations (sigmoid network, MLP) and for
