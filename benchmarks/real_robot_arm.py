@@ -59,7 +59,7 @@ MATLAB = {"narx": 78.18, "hw": 89.91, "nss": 65.19, "greybox": 85.52, "predictor
 # linearised proposal and the regularisation kernel (the options nlid's demo uses for the
 # neural state space).
 FILTER_COLUMNS = ("ekf", "ukf", "pf", "pf_lin")
-LABEL = {"narx": "nonlinear ARX", "hw": "Hammerstein-Wiener [7 7 1]",
+LABEL = {"linear": "linear reference: oe (8, 8, 1)", "narx": "nonlinear ARX", "hw": "Hammerstein-Wiener [7 7 1]",
          "nss": "neural state space (state 1)", "greybox": "grey box, output error",
          "predictor": "grey box, predictor form (1 step)",
          "oe": "linear reference: oe (8, 8, 1)",
@@ -208,8 +208,8 @@ def run(families: list[str], split: bool) -> list[dict[str, Any]]:
 
 def filter_forms(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, Any]:
     """A family's model fitted on ``est`` and its filter forms for ``est`` and ``val``."""
-    if family in ("narx", "hw"):
-        m = fit_narx(est) if family == "narx" else fit_hw(est)
+    if family in ("narx", "hw", "linear"):
+        m = {"narx": fit_narx, "hw": fit_hw, "linear": lambda d: fit_linear(d)[0]}[family](est)
         ss = m.state_space()
         return {"train": (ss, est), "test": (ss, val), "out": 0,
                 "sim": float(nlid.compare(val, m).fits[m.name][0, 0])}
@@ -220,6 +220,8 @@ def filter_forms(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, A
         out = xy.ny - 1  # the measured speed, the 15th output
         return {"train": (ss, xy), "test": (ss, xyv), "out": out,
                 "sim": float(nlid.compare(xyv, m).fits["nss"][0, out])}
+    if family != "greybox":
+        raise SystemExit(f"unknown family {family!r}")
     nlgr, pm = fit_greybox(est)
 
     def form(d: nlid.IOData) -> Any:
