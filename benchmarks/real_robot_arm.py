@@ -59,7 +59,8 @@ MATLAB = {"narx": 78.18, "hw": 89.91, "nss": 65.19, "greybox": 85.52, "predictor
 # linearised proposal and the regularisation kernel (the options nlid's demo uses for the
 # neural state space).
 FILTER_COLUMNS = ("ekf", "ukf", "pf", "pf_lin")
-LABEL = {"linear": "linear reference: oe (8, 8, 1)", "narx": "nonlinear ARX", "hw": "Hammerstein-Wiener [7 7 1]",
+LABEL = {"linear": "linear reference: oe (8, 8, 1)", "narx": "nonlinear ARX",
+         "hw": "Hammerstein-Wiener [7 7 1]",
          "nss": "neural state space (state 1)", "greybox": "grey box, output error",
          "predictor": "grey box, predictor form (1 step)",
          "oe": "linear reference: oe (8, 8, 1)",
