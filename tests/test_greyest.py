@@ -42,6 +42,25 @@ def test_least_squares_and_covariance_closed_form(gain_data):
     assert "Fit to estimation data" in str(m)
 
 
+def huge_gain(t, x, u, p, args):
+    """y = 1e200 θ u: finite sensitivities whose squares overflow."""
+    return x, 1e200 * p["theta"] * u[0] + 0.0 * x[0]
+
+
+def test_covariance_is_unknown_where_the_sensitivities_overflow(gain_data):
+    """Sensitivities whose products overflow (a search that ended in a stiff or diverging
+    region) give a NaN covariance and a word in the report, not a linear-algebra error from
+    the pseudo-inverse."""
+    d, u, y = gain_data
+    noise = nlid.IOData(y - 1.7 * u, u, Ts=1.0)  # the measurement noise alone: θ = 0 fits it
+    model = nlid.GreyBox(huge_gain, 1, 1, 1, [nlid.Parameter("theta", 0.0)], Ts=1.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        m = nlid.nlgreyest(noise, model, max_iter=0, progress=False)
+    assert np.all(np.isnan(m.report.parameter_covariance))
+    assert np.isnan(m.report.parameter_std["theta"])
+    assert "covariance is not available" in m.report.termination
+
+
 @pytest.mark.parametrize("nominal", [pytest.param("zero", marks=pytest.mark.slow), "model"])
 def test_regularization_closed_form(gain_data, nominal):
     # Σ(y − θu)² + λ(θ − θ*)²  ⇒  θ̂ = (Σuy + λθ*) / (Σu² + λ)   (the toolbox's regularised

@@ -40,7 +40,7 @@ BOUNDS = {
     # Not yet MATLAB + 2 (87.52 %): measured 86.50 % with the published values held fixed as
     # the example holds them (40 iterations and six starts end there too); freeing J or the
     # friction terms reaches 87.3-89.1 %; of 14 wide random starts one ends at 88.6 %, with
-    # the arm's spring at zero (a two-mass model), the others at 85.1-86.6 %.
+    # the arm's spring at zero (a two-mass model), one at 73.8 %, the others at 85.1-86.6 %.
     "greybox": (86.2, BENCH.MATLAB["greybox"]),
     # MATLAB + 2 would be 92.87 %: measured 92.37 %.
     "predictor": (92.0, BENCH.MATLAB["predictor"]),

@@ -372,6 +372,9 @@ def _estimated_model(model: GreyBox, data: IOData, res: Any, theta: np.ndarray,
     new._estimation_data_key = _data_key(data)
     if estimate_covariance:
         cov = _covariance(res.jacobian, report.noise_variance, model.ny, y_np)
+        if np.all(np.isnan(cov)):
+            report.termination += (" The parameter covariance is not available: the "
+                                   "sensitivities at the estimate are not finite.")
         report.parameter_covariance = cov
         std_all = np.sqrt(np.clip(np.diag(cov), 0.0, None))
         report.parameter_std = _std_by_name(model, free_p, std_all[:n_tp])
@@ -406,7 +409,8 @@ def _std_by_name(model: GreyBox, free_p: np.ndarray, std: np.ndarray) -> dict[st
 
 
 def _covariance(J: np.ndarray, lam: np.ndarray, ny: int, ys: list[np.ndarray]) -> np.ndarray:
-    """``(Jᵀ (I ⊗ Λ⁻¹) J)⁻¹`` of the output-error criterion at the optimum."""
+    """``(Jᵀ (I ⊗ Λ⁻¹) J)⁻¹`` of the output-error criterion at the optimum; all NaN when the
+    Jacobian ``J`` is not finite there."""
     J = np.asarray(J)
     if ny == 1:
         H = J.T @ J / float(lam[0, 0])
@@ -415,5 +419,9 @@ def _covariance(J: np.ndarray, lam: np.ndarray, ny: int, ys: list[np.ndarray]) -
         Jw = np.einsum("ij,njp->nip", Li, J.reshape(-1, ny, J.shape[1]))
         Jw = Jw.reshape(-1, J.shape[1])
         H = Jw.T @ Jw
+    if not np.all(np.isfinite(H)):
+        # sensitivities that overflow at the estimate (a search that ended in a stiff or
+        # diverging region): the covariance is unknown, not a number to compute
+        return np.full(H.shape, np.nan)
     # pinv: a parameter without influence (or at an active bound) gives a singular H.
     return np.linalg.pinv(H, rcond=1e-12, hermitian=True)
