@@ -59,12 +59,12 @@ MATLAB = {"narx": 78.18, "hw": 89.91, "nss": 65.19, "greybox": 85.52, "predictor
 # linearised proposal and the regularisation kernel (the options nlid's demo uses for the
 # neural state space).
 FILTER_COLUMNS = ("ekf", "ukf", "pf", "pf_lin")
-LABEL = {"linear": "linear reference: oe (8, 8, 1)", "narx": "nonlinear ARX",
-         "hw": "Hammerstein-Wiener [7 7 1]",
+LABEL = {"narx": "nonlinear ARX", "hw": "Hammerstein-Wiener [7 7 1]",
          "nss": "neural state space (state 1)", "greybox": "grey box, output error",
          "predictor": "grey box, predictor form (1 step)",
          "oe": "linear reference: oe (8, 8, 1)",
          "linarx": "linear reference: nlarx, lags 1:8, LinearFcn, simulation focus"}
+LABEL["linear"] = LABEL["oe"]  # the filter table's row of the family "linear" is its OE model
 
 
 def shared_data() -> Path | None:
@@ -91,14 +91,17 @@ def fit_narx(est: nlid.IOData) -> Any:
                       progress=False, name="nlarx1")
 
 
-def fit_linear(est: nlid.IOData) -> tuple[Any, Any]:
-    """The linear bar: OE(8,8,1), and the same model as a linear nonlinear ARX (lags 1..8 of
-    both channels) estimated on the simulation error."""
+def fit_oe(est: nlid.IOData) -> Any:
+    """The linear bar: OE(8,8,1)."""
+    return nlid.oe(est, (8, 8, 1), name="oe")
+
+
+def fit_linarx(est: nlid.IOData) -> Any:
+    """OE(8,8,1)'s structure as a linear nonlinear ARX (lags 1..8 of both channels) estimated
+    on the simulation error."""
     names = ["Angular Velocity", "Torque"]
-    oe = nlid.oe(est, (8, 8, 1), name="oe")
-    arx = nlid.nlarx(est, [nlid.LinearRegressor(names, range(1, 9))], nlid.LinearFcn(),
-                     focus="simulation", progress=False, name="linarx")
-    return oe, arx
+    return nlid.nlarx(est, [nlid.LinearRegressor(names, range(1, 9))], nlid.LinearFcn(),
+                      focus="simulation", progress=False, name="linarx")
 
 
 def fit_hw(est: nlid.IOData) -> Any:
@@ -162,7 +165,7 @@ def scores(family: str, est: nlid.IOData, val: nlid.IOData | None) -> list[dict[
 
         rows = [("nss", m, nss_fit)]
     elif family == "linear":
-        oe, arx = fit_linear(est)
+        oe, arx = fit_oe(est), fit_linarx(est)
         rows = [("oe", oe, lambda d: nlid.compare(d, oe).fits["oe"][0, 0]),
                 ("linarx", arx, lambda d: nlid.compare(d, arx).fits["linarx"][0, 0])]
     elif family == "greybox":
@@ -210,7 +213,7 @@ def run(families: list[str], split: bool) -> list[dict[str, Any]]:
 def filter_forms(family: str, est: nlid.IOData, val: nlid.IOData) -> dict[str, Any]:
     """A family's model fitted on ``est`` and its filter forms for ``est`` and ``val``."""
     if family in ("narx", "hw", "linear"):
-        m = {"narx": fit_narx, "hw": fit_hw, "linear": lambda d: fit_linear(d)[0]}[family](est)
+        m = {"narx": fit_narx, "hw": fit_hw, "linear": fit_oe}[family](est)
         ss = m.state_space()
         return {"train": (ss, est), "test": (ss, val), "out": 0,
                 "sim": float(nlid.compare(val, m).fits[m.name][0, 0])}

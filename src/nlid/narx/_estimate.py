@@ -398,13 +398,18 @@ def _linear_start(model: NonlinearARX, ys: list[np.ndarray], us: list[np.ndarray
         candidate.append(jax.tree_util.tree_map(np.asarray, p))
     if init == "auto":
         resid, th_pred = _residual_functions(model, ys, us, "simulation")
-        cost = jax.jit(lambda th: jnp.mean(resid(th) ** 2))  # one compilation for both starts
+        cost = _mean_square(resid)  # one compilation for both starts
         th_lin_full, _ = ravel_pytree(candidate)
         cost_pred, cost_lin = float(cost(th_pred)), float(cost(th_lin_full))
         if not cost_lin < cost_pred or not np.isfinite(cost_lin):
             return
     model.parameters = candidate
     model.estimation_start = "linear model (simulation focus)"
+
+
+def _mean_square(resid: Callable[[jax.Array], jax.Array]) -> Callable[[jax.Array], jax.Array]:
+    """The compiled mean squared residual ``θ -> mean(resid(θ)²)``, to compare starts."""
+    return jax.jit(lambda th: jnp.mean(resid(th) ** 2))
 
 
 def _stabler_start(model: NonlinearARX, resid: Callable[[jax.Array], jax.Array],
@@ -418,22 +423,22 @@ def _stabler_start(model: NonlinearARX, resid: Callable[[jax.Array], jax.Array],
     the record is still the better start.
 
     Args:
-        model: the linear model ``theta`` belongs to (its parameters are left as they were).
+        model: the linear model ``theta`` belongs to (for its parameter layout, normalisation
+            and regressors; it is not changed).
         resid: the simulation-error residual function of ``model``'s flat parameters.
         theta: the one-step fit's flat parameters.
 
     Returns:
         The flat parameters of the start.
     """
-    saved = model.parameters
-    model.set_theta(theta)
-    model.parameters = [dict(p, L=_stable_own_lags(model, np.asarray(p["L"]), j))
-                        for j, p in enumerate(model.parameters)]
-    damped = model.get_theta()
-    model.parameters = saved
+    _, unravel = ravel_pytree(model.parameters)
+    params = unravel(jnp.asarray(theta))
+    damped = np.asarray(ravel_pytree(
+        [dict(p, L=jnp.asarray(_stable_own_lags(model, np.asarray(p["L"]), j)))
+         for j, p in enumerate(params)])[0])
     if np.array_equal(damped, theta):
         return theta
-    cost = jax.jit(lambda th: jnp.mean(resid(th) ** 2))  # one compilation for both
+    cost = _mean_square(resid)  # one compilation for both
     with np.errstate(over="ignore", invalid="ignore"):
         c_one, c_damped = float(cost(jnp.asarray(theta))), float(cost(jnp.asarray(damped)))
     if np.isfinite(c_damped) and (not np.isfinite(c_one) or c_damped < c_one):
